@@ -1,0 +1,32 @@
+"""sottac_jax: second-order two-timescale actor-critic methods in JAX.
+
+The curvature operators (``sottac_jax.curvature``), solvers
+(``sottac_jax.solvers``), policies, critics and actor-step rules
+(``sottac_jax.methods``) are pure functions over parameter pytrees.
+"""
+
+from sottac_jax import critics, curvature, methods, policies, solvers
+from sottac_jax.critics import ValueCritic
+from sottac_jax.methods import METHODS, ActorBatch, ActorConfig, ActorInfo, actor_step
+from sottac_jax.policies import GaussianMLP, LinearSoftmax
+from sottac_jax.solvers import SolveInfo, conjugate_gradient, inner_iteration, lanczos_extreme_eigenvalues
+
+__all__ = [
+    "METHODS",
+    "ActorBatch",
+    "ActorConfig",
+    "ActorInfo",
+    "GaussianMLP",
+    "LinearSoftmax",
+    "SolveInfo",
+    "ValueCritic",
+    "actor_step",
+    "conjugate_gradient",
+    "critics",
+    "curvature",
+    "inner_iteration",
+    "lanczos_extreme_eigenvalues",
+    "methods",
+    "policies",
+    "solvers",
+]

@@ -1,0 +1,152 @@
+"""Policies: the paper's linear softmax (Gibbs) policy and a Gaussian MLP.
+
+Every policy is a frozen dataclass of static hyperparameters with pure methods
+
+- ``init(key) -> params``
+- ``log_prob(params, obs, action) -> []`` for one sample (callers vmap),
+- ``sample(params, obs, key) -> action``, ``mode(params, obs) -> action``,
+- ``entropy(params, obs) -> []``.
+
+``log_prob`` for one sample is what ``sottac_jax.curvature`` differentiates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Params = Any
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearSoftmax:
+    """Gibbs policy ``π(a|s) ∝ exp(θ_aᵀ[s; 1])`` (paper §4.1).
+
+    ``params = {"theta": [obs_dim (+1 with bias), num_actions]}``; the paper's
+    one-hot feature ``φ(s, a)`` makes ``φ(s, a)ᵀθ`` exactly column ``a`` of
+    ``[s; 1]ᵀθ``. Initialised at zero (the uniform policy), as the paper.
+    """
+
+    obs_dim: int
+    num_actions: int
+    bias: bool = True
+
+    discrete = True
+
+    def init(self, key: chex.PRNGKey) -> Params:
+        del key
+        rows = self.obs_dim + int(self.bias)
+        return {"theta": jnp.zeros((rows, self.num_actions), jnp.float32)}
+
+    def logits(self, params: Params, obs: chex.Array) -> chex.Array:
+        """``obs [obs_dim] -> logits [num_actions]``."""
+        chex.assert_rank(obs, 1)
+        features = jnp.concatenate([obs, jnp.ones((1,), obs.dtype)]) if self.bias else obs
+        return features @ params["theta"]
+
+    def log_prob(self, params: Params, obs: chex.Array, action: chex.Array) -> chex.Array:
+        return jax.nn.log_softmax(self.logits(params, obs))[action]
+
+    def sample(self, params: Params, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
+        return jax.random.categorical(key, self.logits(params, obs))
+
+    def mode(self, params: Params, obs: chex.Array) -> chex.Array:
+        return jnp.argmax(self.logits(params, obs))
+
+    def entropy(self, params: Params, obs: chex.Array) -> chex.Array:
+        logp = jax.nn.log_softmax(self.logits(params, obs))
+        return -jnp.sum(jnp.exp(logp) * logp)
+
+
+class _GaussianTorso(nn.Module):
+    hidden: Sequence[int]
+    action_dim: int
+    init_log_std: float
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for width in self.hidden:
+            x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
+        mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+        log_std = nn.Dense(
+            self.action_dim,
+            kernel_init=nn.initializers.orthogonal(0.01),
+            bias_init=nn.initializers.constant(self.init_log_std),
+        )(x)
+        return mean, log_std
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianMLP:
+    """Diagonal Gaussian ``N(μ_θ(s), σ_θ(s)²)`` with an MLP torso (paper §4.2).
+
+    The mean is ``tanh``-bounded and scaled into ``[action_low, action_high]``;
+    the state-dependent standard deviation ``exp(log σ_θ(s))`` is clipped to
+    ``[std_min, std_max]``. Samples are not squashed: the environment clips
+    them, so ``log_prob`` is the exact Gaussian density of what was sampled.
+    """
+
+    obs_dim: int
+    action_dim: int
+    action_low: tuple[float, ...] | float = -1.0
+    action_high: tuple[float, ...] | float = 1.0
+    hidden: tuple[int, ...] = (64, 64)
+    std_min: float = 0.05
+    std_max: float = 1.0
+    init_std: float = 0.5
+
+    discrete = False
+
+    def __post_init__(self):
+        if not 0.0 < self.std_min < self.std_max:
+            raise ValueError(f"need 0 < std_min < std_max, got {self.std_min}, {self.std_max}")
+        if not self.std_min <= self.init_std <= self.std_max:
+            raise ValueError(
+                f"init_std must lie in [std_min, std_max] = [{self.std_min}, {self.std_max}], "
+                f"got {self.init_std}"
+            )
+
+    @property
+    def _net(self) -> _GaussianTorso:
+        return _GaussianTorso(tuple(self.hidden), self.action_dim, math.log(self.init_std))
+
+    def init(self, key: chex.PRNGKey) -> Params:
+        return self._net.init(key, jnp.zeros((self.obs_dim,), jnp.float32))
+
+    def mean_std(self, params: Params, obs: chex.Array) -> tuple[chex.Array, chex.Array]:
+        """``obs [obs_dim] -> (mean [action_dim], std [action_dim])``."""
+        chex.assert_rank(obs, 1)
+        raw_mean, log_std = self._net.apply(params, obs)
+        low = jnp.asarray(self.action_low, raw_mean.dtype)
+        high = jnp.asarray(self.action_high, raw_mean.dtype)
+        mean = low + 0.5 * (jnp.tanh(raw_mean) + 1.0) * (high - low)
+        log_std = jnp.clip(log_std, math.log(self.std_min), math.log(self.std_max))
+        return mean, jnp.exp(log_std)
+
+    def log_prob(self, params: Params, obs: chex.Array, action: chex.Array) -> chex.Array:
+        mean, std = self.mean_std(params, obs)
+        z = (action - mean) / std
+        return jnp.sum(-0.5 * z**2 - jnp.log(std) - _LOG_SQRT_2PI)
+
+    def sample(self, params: Params, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
+        mean, std = self.mean_std(params, obs)
+        return mean + std * jax.random.normal(key, mean.shape, mean.dtype)
+
+    def mode(self, params: Params, obs: chex.Array) -> chex.Array:
+        return self.mean_std(params, obs)[0]
+
+    def entropy(self, params: Params, obs: chex.Array) -> chex.Array:
+        _, std = self.mean_std(params, obs)
+        return jnp.sum(jnp.log(std) + _LOG_SQRT_2PI + 0.5)
+
+
+Policy = LinearSoftmax | GaussianMLP
