@@ -1,0 +1,148 @@
+"""The frozen, typed training configuration and its validation.
+
+Every field carries its help text (``metadata["help"]``), from which the
+command line is generated. Derived quantities (batch size, number of
+iterations, the actor config) are properties, never written back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from sottac_jax.methods import METHODS, ActorConfig
+
+SCHEDULES = ("constant", "linear")
+PAPER_SEEDS = (42, 100, 2026, 777, 1234)
+
+
+def _field(default: Any, help: str, **kw):
+    return dataclasses.field(default=default, metadata={"help": help, **kw})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A training run: environment, method, and every hyperparameter."""
+
+    env: str = _field("cartpole", "environment name (see sottac_jax.envs)")
+    method: str = _field("acgn2", f"actor-step rule: {', '.join(METHODS)}")
+    seeds: tuple[int, ...] = _field(PAPER_SEEDS, "run seeds, vmapped together")
+    total_steps: int = _field(300_000, "environment steps per seed")
+    num_envs: int = _field(16, "parallel environments per seed")
+    rollout_steps: int = _field(128, "steps per environment per iteration (batch = num_envs x rollout_steps)")
+    gamma: float = _field(0.99, "discount factor")
+    occupancy_weight: bool = _field(
+        True, "weight samples by gamma^t, the discounted occupancy of the paper's E_rho (t = step in episode)"
+    )
+    actor_lr: float = _field(10.0, "actor step size alpha (initial value of its schedule)")
+    actor_schedule: str = _field("constant", f"actor step-size schedule: {', '.join(SCHEDULES)} (linear decays to 0)")
+    damping: float = _field(-1.0, "lambda of H + lambda*I (< 0 for acgn1/acgn2); delta of F + delta*I (> 0) for npg")
+    solver: str = _field("cg", "solver for the damped system: cg or inner (the paper's inner iteration)")
+    max_iters: int = _field(10, "CG iteration cap, or the number of inner iterations")
+    cg_tol: float = _field(1e-6, "CG relative residual tolerance")
+    inner_step_size: float = _field(0.1, "eta of the paper's inner iteration")
+    curvature_filter: str = _field(
+        "solver", "negative-definiteness check: solver (CG's p'Ap <= 0 test) or lanczos (plus a Lanczos estimate)"
+    )
+    lanczos_iters: int = _field(8, "Lanczos steps when curvature_filter = lanczos")
+    q_baseline: str = _field("batch_min", "ACGN2 Q weights: none, or batch_min (shift so the batch minimum is 0)")
+    critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)")
+    critic_epochs: int = _field(10, "critic TD(0) passes over each batch, before the actor step")
+    critic_minibatches: int = _field(1, "minibatches per critic pass")
+    critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
+    policy_hidden: tuple[int, ...] = _field((64, 64), "Gaussian MLP policy widths (continuous actions)")
+    std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation")
+    std_max: float = _field(1.0, "Gaussian policy: upper clip of the standard deviation")
+    init_std: float = _field(0.5, "Gaussian policy: initial standard deviation")
+    normalize_obs: bool = _field(False, "running observation normalisation (kept in the train state)")
+    reward_scale: float = _field(1.0, "multiplies rewards before learning (returns are reported unscaled)")
+    iterations_per_chunk: int = _field(8, "iterations per jitted chunk (one lax.scan)")
+    eval_every: int = _field(1, "evaluate after every this many chunks")
+    eval_episodes: int = _field(16, "fresh episodes per periodic evaluation (stochastic and greedy)")
+    final_eval_episodes: int = _field(32, "fresh stochastic and greedy episodes for the final evaluation")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_iterations(self) -> int:
+        """Iterations per seed: the budget rounded up to whole chunks."""
+        per_chunk = self.batch_size * self.iterations_per_chunk
+        return math.ceil(self.total_steps / per_chunk) * self.iterations_per_chunk
+
+    @property
+    def num_chunks(self) -> int:
+        return self.num_iterations // self.iterations_per_chunk
+
+    @property
+    def actor(self) -> ActorConfig:
+        return ActorConfig(
+            method=self.method,
+            damping=self.damping,
+            solver=self.solver,
+            max_iters=self.max_iters,
+            cg_tol=self.cg_tol,
+            inner_step_size=self.inner_step_size,
+            curvature_filter=self.curvature_filter,
+            lanczos_iters=self.lanczos_iters,
+            q_baseline=self.q_baseline,
+        )
+
+    def replace(self, **changes) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def validate(self) -> "TrainConfig":
+        """Raise ``ValueError`` saying what is wrong and what is allowed."""
+        from sottac_jax import envs
+
+        envs.get_spec(self.env)
+        self.actor.validate()
+        if not self.seeds:
+            raise ValueError("seeds: at least one seed is needed")
+        if len(set(self.seeds)) != len(self.seeds):
+            dup = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
+            raise ValueError(f"seeds: each seed may appear once; repeated: {dup}")
+        if any(not 0 <= s < 2**32 for s in self.seeds):
+            raise ValueError(f"seeds must be integers in [0, 2**32); got {list(self.seeds)}")
+        positive_ints = (
+            "total_steps",
+            "num_envs",
+            "rollout_steps",
+            "critic_epochs",
+            "critic_minibatches",
+            "iterations_per_chunk",
+            "eval_every",
+            "eval_episodes",
+            "final_eval_episodes",
+        )
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.final_eval_episodes < 16:
+            raise ValueError(f"final_eval_episodes must be >= 16, got {self.final_eval_episodes}")
+        if self.batch_size % self.critic_minibatches:
+            raise ValueError(
+                f"critic_minibatches ({self.critic_minibatches}) must divide the batch "
+                f"num_envs x rollout_steps = {self.batch_size}"
+            )
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
+        for name in ("actor_lr", "critic_lr", "reward_scale"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value}")
+        if self.actor_schedule not in SCHEDULES:
+            raise ValueError(f"unknown actor_schedule {self.actor_schedule!r}; valid: {', '.join(SCHEDULES)}")
+        if not 0.0 < self.std_min < self.std_max:
+            raise ValueError(f"need 0 < std_min < std_max, got std_min={self.std_min}, std_max={self.std_max}")
+        if not self.std_min <= self.init_std <= self.std_max:
+            raise ValueError(f"init_std must lie in [std_min, std_max], got {self.init_std}")
+        if any(w < 1 for w in self.critic_hidden + self.policy_hidden):
+            raise ValueError("hidden widths must be positive integers")
+        return self

@@ -1,0 +1,100 @@
+"""Environment registry: the paper's named environments and adapter prefixes.
+
+``get_spec(name)`` validates a name without building anything (nor
+importing the optional dependency); ``make_env(name)`` builds it. Named
+environments carry their default policy and return threshold;
+``gymnax:<id>``, ``brax:<name>`` and ``gymnasium:<id>`` reach any
+environment of those libraries through the same adapters.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv
+from sottac_jax.envs.gymnax_env import GymnaxEnv
+
+# Optional dependency of each adapter module: (module, pip package).
+_ADAPTERS = {
+    "gymnax": ("sottac_jax.envs.gymnax_env", "GymnaxEnv", "gymnax"),
+    "brax": ("sottac_jax.envs.brax_env", "BraxEnv", "brax mujoco-mjx"),
+    "gymnasium": ("sottac_jax.envs.gymnasium_env", "GymnasiumEnv", "gymnasium[box2d]"),
+}
+
+
+def _adapter(prefix: str):
+    module, cls, package = _ADAPTERS[prefix]
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except ImportError as err:
+        raise ImportError(f"{prefix} environments need the package(s) {package}: pip install {package} ({err})") from err
+
+ENVS: dict[str, EnvSpec] = {
+    "cartpole": EnvSpec(
+        name="cartpole",
+        make=lambda: GymnaxEnv.make("CartPole-v1", name="cartpole"),
+        policy="linear_softmax",
+        return_threshold=475.0,
+        description="gymnax CartPole-v1, 500-step limit",
+    ),
+    "lunarlander": EnvSpec(
+        name="lunarlander",
+        make=lambda: _adapter("gymnasium").make("LunarLander-v3", name="lunarlander"),
+        policy="linear_softmax",
+        return_threshold=200.0,
+        host=True,
+        description="gymnasium LunarLander-v3 (Box2D) on the host, bridged to the jitted update",
+    ),
+    "reacher": EnvSpec(
+        name="reacher",
+        make=lambda: _adapter("brax").make("reacher", name="reacher", episode_length=50),
+        policy="gaussian_mlp",
+        return_threshold=None,
+        description="brax/MJX reacher, 50-step episodes (as gymnasium Reacher-v5)",
+    ),
+    "humanoid": EnvSpec(
+        name="humanoid",
+        make=lambda: _adapter("brax").make("humanoid", name="humanoid", episode_length=1000),
+        policy="gaussian_mlp",
+        return_threshold=None,
+        description="brax/MJX humanoid, 1000-step episodes",
+    ),
+}
+
+PREFIXES: dict[str, str] = {
+    "gymnax": "any gymnax id, e.g. gymnax:Acrobot-v1",
+    "brax": "any brax env, e.g. brax:ant",
+    "gymnasium": "any gymnasium id, e.g. gymnasium:MountainCar-v0",
+}
+
+
+def valid_names() -> str:
+    """A one-line list of what ``get_spec`` accepts, for error messages."""
+    named = ", ".join(ENVS)
+    prefixed = "; ".join(f"{p}:<id> ({what})" for p, what in PREFIXES.items())
+    return f"{named}; or {prefixed}"
+
+
+def get_spec(name: str) -> EnvSpec:
+    """The spec of a named or prefixed environment; ``ValueError`` otherwise."""
+    if name in ENVS:
+        return ENVS[name]
+    prefix, sep, env_id = name.partition(":")
+    if sep and env_id and prefix in PREFIXES:
+        return EnvSpec(
+            name=name,
+            make=lambda: _adapter(prefix).make(env_id),
+            policy="auto",
+            return_threshold=None,
+            host=prefix == "gymnasium",
+            description=f"{prefix} {env_id}",
+        )
+    raise ValueError(f"unknown environment {name!r}; valid: {valid_names()}")
+
+
+def make_env(name: str):
+    """Build the environment ``name`` (see ``get_spec``)."""
+    return get_spec(name).make()
+
+
+__all__ = ["ENVS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "get_spec", "make_env", "valid_names"]

@@ -1,0 +1,72 @@
+"""The environment interface the trainer consumes.
+
+A ``JaxEnv`` is a single (unbatched) environment with pure ``reset`` and
+``step``; the trainer vmaps it over envs and seeds and steps it inside
+``lax.scan``. ``step`` resets automatically: the returned ``obs`` is where
+the next action is taken, ``final_obs`` is the true ``s_{t+1}`` of this
+transition (the last observation of the episode when it ended), and
+``terminated`` / ``truncated`` are kept apart so that the critic bootstraps
+through truncation and not through termination.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Protocol
+
+import chex
+
+
+class EnvStep(NamedTuple):
+    """One transition of one env; scalars except the observations."""
+
+    state: Any
+    obs: chex.Array
+    reward: chex.Array
+    terminated: chex.Array
+    truncated: chex.Array
+    final_obs: chex.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionSpace:
+    """Discrete ``num_actions`` or a box ``[low, high]^action_dim``."""
+
+    discrete: bool
+    num_actions: int = 0
+    action_dim: int = 0
+    low: tuple[float, ...] = ()
+    high: tuple[float, ...] = ()
+
+
+class JaxEnv(Protocol):
+    """A jittable, vmappable single environment."""
+
+    name: str
+    obs_dim: int
+    action_space: ActionSpace
+    max_episode_steps: int
+
+    def reset(self, key: chex.PRNGKey) -> tuple[Any, chex.Array]:
+        """``key -> (state, obs [obs_dim])``."""
+
+    def step(self, key: chex.PRNGKey, state: Any, action: chex.Array) -> EnvStep:
+        """One step with automatic reset."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    """What the registry knows about a named environment.
+
+    ``make`` builds the env (importing its optional dependency then).
+    ``return_threshold`` is the score at which the task counts as solved
+    (``None`` where there is none). ``host`` marks environments that step on
+    the host (gymnasium) rather than inside the jitted scan.
+    """
+
+    name: str
+    make: Callable[[], Any]
+    policy: str
+    return_threshold: float | None
+    host: bool = False
+    description: str = ""
