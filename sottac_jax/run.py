@@ -118,6 +118,20 @@ def seed_keys(seeds) -> jax.Array:
     return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.uint32))
 
 
+def seed_lanes(seeds) -> list[int]:
+    """The vmap lanes that run ``seeds``: the seeds, or one seed twice.
+
+    A vmap of width 1 is not bit-identical to a lane of a wider one on XLA:CPU:
+    the algebraic simplifier drops the size-1 batch dimension, and the
+    unbatched dot that contracts over the samples (``xᵀw`` in every gradient)
+    then sums in another order (measured: 1e-7 relative on the first actor
+    gradient, growing through training). Widths >= 2 agree lane for lane, so
+    a lone seed runs beside a copy of itself and the copy is dropped.
+    """
+    seeds = list(seeds)
+    return seeds if len(seeds) > 1 else seeds * 2
+
+
 def _first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float | None):
     if threshold is None:
         return None
@@ -193,7 +207,8 @@ def run_experiment(
     seeds = list(config.seeds)
 
     driver = make_driver(config)
-    keys = seed_keys(seeds)
+    keys = seed_keys(seed_lanes(seeds))
+    n_seeds = len(seeds)
     compile_s = driver.compile(keys)
 
     log = _Log()
@@ -209,7 +224,7 @@ def run_experiment(
     for chunk in range(config.num_chunks):
         t0 = time.perf_counter()
         state, metrics = driver.chunk(state)
-        metrics = jax.tree.map(np.asarray, metrics)
+        metrics = jax.tree.map(lambda x: np.asarray(x)[:n_seeds], metrics)
         t1 = time.perf_counter()
         train_s += t1 - t0
         bad = ~metrics.finite
@@ -221,7 +236,7 @@ def run_experiment(
             break
         ev = None
         if (chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1:
-            ev = jax.tree.map(np.asarray, driver.evaluate(state, config.eval_episodes))
+            ev = jax.tree.map(lambda x: np.asarray(x)[:n_seeds], driver.evaluate(state, config.eval_episodes))
         t2 = time.perf_counter()
         _record(log, config, seeds, chunk, metrics, ev)
         steps_now = int(metrics.env_steps[0, -1])
@@ -242,7 +257,7 @@ def run_experiment(
 
     final = None
     if failure is None:
-        final = jax.tree.map(np.asarray, driver.evaluate(state, config.final_eval_episodes))
+        final = jax.tree.map(lambda x: np.asarray(x)[:n_seeds], driver.evaluate(state, config.final_eval_episodes))
     wall_s = time.perf_counter() - start
     total_steps = int(log.rows[-1]["env_steps"]) if log.rows else 0
     summary = _summary(config, seeds, log, final, threshold, failure, compile_s, wall_s, train_s, total_steps)

@@ -1,0 +1,210 @@
+"""Trainer: reproducibility, seed-vmap exactness, learning, the CLI's contract."""
+
+from __future__ import annotations
+
+import functools
+import json
+import subprocess
+import sys
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import train as cli
+from sottac_jax import envs
+from sottac_jax.defaults import default_config
+from sottac_jax.run import NonFiniteError, run_experiment, seed_keys, seed_lanes
+from sottac_jax.train import make_train
+
+TINY = dict(
+    num_envs=4,
+    rollout_steps=32,
+    iterations_per_chunk=2,
+    total_steps=4 * 32 * 2 * 2,
+    eval_episodes=4,
+    final_eval_episodes=16,
+    critic_hidden=(16, 16),
+)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(config):
+    trainer = make_train(config, envs.make_env(config.env))
+    return (
+        jax.jit(jax.vmap(trainer.init)),
+        jax.jit(jax.vmap(trainer.train_chunk)),
+        jax.jit(jax.vmap(lambda s: trainer.evaluate(s, 4))),
+    )
+
+
+def _run_chunks(config, seeds, chunks=2):
+    """What the host loop does: ``jit(vmap(train_chunk))`` over ``seed_lanes(seeds)``."""
+    init, chunk, evaluate = _jitted(config)
+    lanes = seed_lanes(seeds)
+    state = init(seed_keys(lanes))
+    out = []
+    for _ in range(chunks):
+        state, metrics = chunk(state)
+        out.append(metrics)
+    metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *out)
+    return state, metrics, evaluate(state)
+
+
+@pytest.mark.parametrize("method", ["acgn2", "npg"])
+def test_seeds_in_one_vmap_equal_seeds_run_alone(method):
+    config = default_config("cartpole", method, **TINY)
+    seeds = [42, 100, 2026]
+    state, metrics, ev = _run_chunks(config, seeds)
+    for i, seed in enumerate(seeds):
+        alone_state, alone_metrics, alone_ev = _run_chunks(config, [seed])
+        for together, alone in zip(jax.tree.leaves((metrics, ev)), jax.tree.leaves((alone_metrics, alone_ev))):
+            np.testing.assert_array_equal(np.asarray(together)[i], np.asarray(alone)[0])
+        for together, alone in zip(jax.tree.leaves(state.policy_params), jax.tree.leaves(alone_state.policy_params)):
+            np.testing.assert_array_equal(np.asarray(together)[i], np.asarray(alone)[0])
+
+
+def test_same_config_twice_gives_identical_files(tmp_path):
+    config = default_config("cartpole", "acgn2", seeds=(42, 7), **TINY)
+    run_experiment(config, tmp_path / "a", progress=False)
+    run_experiment(config, tmp_path / "b", progress=False)
+    a = (tmp_path / "a" / "metrics.csv").read_text()
+    assert a == (tmp_path / "b" / "metrics.csv").read_text()
+    assert len(a.splitlines()) == 1 + 2 * config.num_iterations
+    for name in ("config.json", "summary.json", "learning_curve.png", "timing.csv"):
+        assert (tmp_path / "a" / name).is_file()
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["status"] == "ok"
+    assert [s["seed"] for s in summary["seeds"]] == [42, 7]
+    for key in ("final_return", "final_greedy_return", "steps_to_threshold"):
+        assert key in summary["seeds"][0]
+    for key in ("compile_s", "wall_s", "env_steps_per_s"):
+        assert summary[key] > 0
+    header = a.splitlines()[0].split(",")
+    for column in ("seed", "iteration", "env_steps", "mean_return", "eval_return", "critic_loss", "grad_norm",
+                   "step_norm", "rejected", "cg_iterations", "cg_residual", "curvature"):
+        assert column in header
+
+
+def test_rollout_keeps_termination_and_truncation_apart():
+    """CartPole with a 20-step limit: truncated steps carry the true final observation."""
+    config = default_config("cartpole", "vanilla", **TINY)
+    env = envs.GymnaxEnv.make("CartPole-v1")
+    env = env.__class__(**{**env.__dict__, "params": env.params.replace(max_steps_in_episode=20),
+                           "max_episode_steps": 20})
+    trainer = make_train(config, env)
+    state = trainer.init(jax.random.PRNGKey(0))
+    # Drive a rollout through one iteration and inspect the transitions it made.
+    rollout_state = state
+    traj = []
+    carry = rollout_state.env
+    key = jax.random.PRNGKey(1)
+    for _ in range(45):
+        key, k_act, k_env = jax.random.split(key, 3)
+        action = trainer.act(rollout_state, carry.obs, k_act)
+        out = jax.vmap(env.step)(jax.random.split(k_env, config.num_envs), carry.state, action)
+        traj.append((carry.obs, out))
+        carry = carry._replace(state=out.state, obs=out.obs)
+    truncated = np.array([o.truncated for _, o in traj])
+    terminated = np.array([o.terminated for _, o in traj])
+    assert truncated.any(), "a 20-step limit must truncate within 45 steps"
+    assert not (truncated & terminated).any()
+    t, e = np.argwhere(truncated)[0]
+    final_obs, next_obs = np.asarray(traj[t][1].final_obs[e]), np.asarray(traj[t][1].obs[e])
+    # The final observation continues the trajectory; the returned one is a reset (|x| < 0.05).
+    assert not np.allclose(final_obs, next_obs)
+    assert np.all(np.abs(next_obs) <= 0.05)
+    np.testing.assert_allclose(np.asarray(traj[t][0][e]), np.asarray(traj[t - 1][1].final_obs[e]))
+
+
+def test_short_cartpole_run_learns():
+    """60 k steps of ACGN2 take the uniform policy (return ~20) past 100."""
+    config = default_config("cartpole", "acgn2", seeds=(42,), total_steps=60_000, eval_episodes=8)
+    trainer = make_train(config, envs.make_env("cartpole"))
+    state = jax.jit(jax.vmap(trainer.init))(seed_keys(config.seeds))
+    chunk = jax.jit(jax.vmap(trainer.train_chunk))
+    first = None
+    for _ in range(config.num_chunks):
+        state, metrics = chunk(state)
+        first = float(metrics.mean_return[0, 0]) if first is None else first
+    ev = jax.jit(jax.vmap(lambda s: trainer.evaluate(s, 16)))(state)
+    assert first < 50
+    assert float(ev.stochastic_return[0]) > 100, ev
+
+
+def test_nonfinite_parameters_stop_the_run_and_are_reported(tmp_path):
+    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, **TINY)
+    with pytest.raises(NonFiniteError, match=r"seed \d+, iteration \d+"):
+        run_experiment(config, tmp_path / "bad", progress=False)
+    summary = json.loads((tmp_path / "bad" / "summary.json").read_text())
+    assert summary["status"] == "nonfinite"
+    assert "non-finite" in summary["error"]
+
+
+BAD_ARGS = [
+    (["--env", "pong"], "unknown environment"),
+    (["--method", "newton"], "valid methods"),
+    (["--seeds"], "expected at least one"),
+    (["--seeds", "1", "1"], "repeated"),
+    (["--total-steps", "0"], "total_steps must be a positive integer"),
+    (["--damping", "0.5"], "λ < 0"),
+    (["--method", "npg", "--damping", "-0.5"], "δ > 0"),
+    (["--gamma", "1.5"], "gamma must lie in"),
+    (["--actor-lr", "-1"], "actor_lr must be a positive"),
+    (["--max-iters", "0"], "max_iters must be a positive integer"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_ARGS)
+def test_cli_bad_input_exits_2_and_writes_nothing(argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv + ["--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_bad_input_in_a_real_process(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.train", "--env", "nope", "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert "valid: cartpole" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_cli_refuses_an_existing_out_dir(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_cli_help_documents_every_hyperparameter(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = capsys.readouterr().out
+    for flag in ("--env", "--method", "--seeds", "--total-steps", "--out", "--actor-lr", "--critic-lr",
+                 "--damping", "--occupancy-weight", "--critic-hidden"):
+        assert flag in text
+
+
+def test_chunk_does_not_recompile():
+    config = default_config("cartpole", "acgn1", **TINY)
+    trainer = make_train(config, envs.make_env("cartpole"))
+    chunk = jax.jit(jax.vmap(chex.assert_max_traces(trainer.train_chunk, n=1)))
+    state = jax.jit(jax.vmap(trainer.init))(seed_keys([1, 2]))
+    for _ in range(3):
+        state, _ = chunk(state)
+    assert int(state.iteration[0]) == 3 * config.iterations_per_chunk
+    assert jnp.all(state.env_steps == 3 * config.iterations_per_chunk * config.batch_size)
