@@ -80,9 +80,11 @@ def outer_product_operator(log_prob: LogProb, params: Params, obs, actions, weig
     """
     _check(obs, actions, weights)
     logp = _batched_log_prob(log_prob, obs, actions)
-    _, jvp = jax.linearize(logp, params)
+    logp_value, jvp = jax.linearize(logp, params)
     vjp = jax.linear_transpose(jvp, params)
-    scale = jax.lax.stop_gradient(weights) / weights.shape[0]
+    # The transpose only accepts cotangents of the log-prob's own dtype (e.g.
+    # float32 parameters with float64 weights under x64).
+    scale = (jax.lax.stop_gradient(weights) / weights.shape[0]).astype(logp_value.dtype)
 
     def apply(v: Params) -> Params:
         (out,) = vjp(scale * jvp(v))

@@ -89,7 +89,7 @@ class ActorConfig:
             )
         for name in ("max_iters", "lanczos_iters"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not self.cg_tol >= 0:
             raise ValueError(f"cg_tol must be >= 0, got {self.cg_tol}")
@@ -115,8 +115,9 @@ class ActorBatch(NamedTuple):
 class ActorInfo(NamedTuple):
     """Diagnostics of one actor step (scalars).
 
-    ``curvature`` is the Rayleigh quotient ``ΔᵀH̃Δ / ‖Δ‖²`` of the solved step
-    for the undamped curvature (``ΔᵀFΔ/‖Δ‖²`` for npg; 0 for vanilla).
+    ``curvature`` is the Rayleigh quotient ``ΔᵀH̃Δ / ‖Δ‖²`` of the solver's
+    solution (before the filter) for the undamped curvature (``ΔᵀFΔ/‖Δ‖²``
+    for npg); 0 for vanilla and for a zero solution.
     """
 
     grad_norm: chex.Array
@@ -150,6 +151,7 @@ def actor_step(
     step_size: chex.Numeric,
 ) -> tuple[Params, ActorInfo]:
     """``θ ← θ + α Δ`` with the method's ``Δ``; ``step_size`` α may be traced."""
+    config.validate()
     g = curvature.policy_gradient(
         log_prob, params, batch.obs, batch.actions, batch.occupancy * batch.advantages
     )
@@ -181,12 +183,13 @@ def actor_step(
         rejected = info.nonpositive_curvature | ~jnp.isfinite(optax.tree.norm(x))
         if config.curvature_filter == "lanczos":
             eig = solvers.lanczos_extreme_eigenvalues(matvec, g, num_iters=config.lanczos_iters)
-            rejected = rejected | (eig.min_eigenvalue <= 0.0)
+            # Lanczos needs a non-zero start; a zero gradient gives a zero step anyway.
+            rejected = rejected | ((eig.min_eigenvalue <= 0.0) & (grad_norm > 0.0))
         fallback = optax.tree.scale(1.0 / abs(lam), g)
         direction = optax.tree.where(rejected, fallback, x)
         iterations = info.iterations
         residual = info.residual_norm
-        curv = sign * info.rayleigh - lam
+        curv = jnp.where(optax.tree.norm(x) > 0.0, sign * info.rayleigh - lam, 0.0)
 
     new_params = optax.tree.add_scale(params, step_size, direction)
     info = ActorInfo(

@@ -132,7 +132,8 @@ def inner_iteration(
     ``A`` is positive definite and ``η < 2 / λ_max(A)``. ``num_iters``
     applications of ``A``; the residual and ``xᵀAx = xᵀ(b − r)`` come free.
     ``nonpositive_curvature`` is set when the Rayleigh quotient of the result
-    is ``≤ 0``.
+    is ``≤ 0``; a zero result (``b = 0``) meets no direction and is not
+    flagged, as in ``conjugate_gradient``.
     """
     if num_iters < 1:
         raise ValueError(f"num_iters must be a positive integer, got {num_iters}")
@@ -150,7 +151,7 @@ def inner_iteration(
     info = SolveInfo(
         iterations=final.iteration,
         residual_norm=optax.tree.norm(final.r),
-        nonpositive_curvature=rayleigh <= 0.0,
+        nonpositive_curvature=(rayleigh <= 0.0) & (xx > 0.0),
         rayleigh=rayleigh,
     )
     return final.x, info

@@ -1,0 +1,53 @@
+"""Shared fixtures for the core test suite.
+
+Float64 is switched on per test (``x64``) with ``jax.enable_x64`` as a context
+manager, never globally: the trainer tests run in JAX's float32 default.
+``variant`` plays the part of ``chex.variants(with_jit=True, without_jit=True)``
+for pytest: a test that takes it runs once under ``jax.jit`` and once eagerly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+
+X64_AT_START = bool(jax.config.jax_enable_x64)
+
+
+@pytest.fixture
+def x64():
+    """Run the test (and the fixtures that depend on this one) in float64."""
+    with jax.enable_x64(True):
+        assert jnp.zeros(()).dtype == jnp.float64
+        yield
+
+
+def _without_jit(fn, **kwargs):
+    del kwargs
+    return fn
+
+
+@pytest.fixture(params=["with_jit", "without_jit"])
+def variant(request):
+    """``jax.jit`` or the identity, like a chex variant."""
+    return jax.jit if request.param == "with_jit" else _without_jit
+
+
+def to_float64(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), tree)
+
+
+def ravel(tree) -> jax.Array:
+    return jax.flatten_util.ravel_pytree(tree)[0]
+
+
+def dense_from_operator(operator, params) -> np.ndarray:
+    """kfac-jax style: apply ``operator`` to every basis vector, stack the columns."""
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    eye = np.eye(flat.shape[0], dtype=flat.dtype)
+    columns = [ravel(operator(unravel(jnp.asarray(e)))) for e in eye]
+    return np.stack([np.asarray(c) for c in columns], axis=1)
