@@ -117,12 +117,21 @@ def fisher(log_prob: LogProb, params: Params, obs, actions, weights=None) -> Lin
 def acgn1(log_prob: LogProb, params: Params, obs, actions, advantages) -> LinearOperator:
     """ACGN1 curvature ``A1 + A2 = H1 + H2`` with advantage weights (paper eq. 27).
 
-    Computed as one HVP of the likelihood-ratio surrogate at ``θ_old = params``
+    One HVP of the likelihood-ratio surrogate at ``θ_old = params``
     (``∇²π/π = ∇²log π + ∇log π ∇log πᵀ``), which costs less than applying
-    ``h1`` and ``h2`` separately and gives the same operator.
+    ``h1`` and ``h2`` separately and gives the same operator. The ratio is
+    written ``exp(log π_θ − sg[log π_θ])`` (DiCE's "magic box", Foerster et
+    al. 2018): equal to ``π_θ/π_θold`` with all its derivatives at
+    ``θ = θ_old``, without a second forward pass for ``log π_θold``.
     """
     _check(obs, actions, advantages)
-    surrogate = likelihood_ratio_surrogate(log_prob, params, obs, actions, advantages)
+    logp = _batched_log_prob(log_prob, obs, actions)
+    w = jax.lax.stop_gradient(advantages)
+
+    def surrogate(theta: Params) -> chex.Array:
+        logp_theta = logp(theta)
+        return jnp.mean(w * jnp.exp(logp_theta - jax.lax.stop_gradient(logp_theta)))
+
     return hessian_operator(surrogate, params)
 
 

@@ -373,33 +373,36 @@ def make_train(config: TrainConfig, env) -> Trainer:
     def evaluate(state: TrainState, num_episodes: int) -> EvalMetrics:
         """Mean return of ``num_episodes`` fresh episodes, sampled and greedy.
 
-        Each episode runs to its end or to ``max_episode_steps``; the keys
-        depend only on the seed and the iteration, not on training noise.
+        Both sets run side by side in one loop, each episode to its end or to
+        ``max_episode_steps``; the loop stops when every episode has ended.
+        The keys depend only on the seed and the iteration.
         """
         key = jax.random.fold_in(state.eval_key, state.iteration)
+        k_reset, k_run = jax.random.split(key)
+        n = 2 * num_episodes
+        greedy = jnp.arange(n) >= num_episodes
+        env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, n))
 
-        def episode_returns(key, greedy: bool):
-            k_reset, k_run = jax.random.split(key)
-            env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
+        def cond(carry):
+            t, _, _, _, alive, _ = carry
+            return (t < env.max_episode_steps) & jnp.any(alive)
 
-            def step(carry, step_key):
-                env_state, obs, total, alive = carry
-                k_act, k_env = jax.random.split(step_key)
-                if greedy:
-                    action = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, normalize_obs(state, obs))
-                else:
-                    action = act(state, obs, k_act)
-                out = jax.vmap(env.step)(jax.random.split(k_env, num_episodes), env_state, action)
-                total = total + jnp.where(alive, out.reward, 0.0)
-                alive = alive & ~(out.terminated | out.truncated)
-                return (out.state, out.obs, total, alive), None
+        def body(carry):
+            t, env_state, obs, total, alive, key = carry
+            key, k_act, k_env = jax.random.split(key, 3)
+            sampled = act(state, obs, k_act)
+            modes = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, normalize_obs(state, obs))
+            action = jnp.where(greedy.reshape((n,) + (1,) * (modes.ndim - 1)), modes, sampled)
+            out = jax.vmap(env.step)(jax.random.split(k_env, n), env_state, action)
+            total = total + jnp.where(alive, out.reward, 0.0)
+            alive = alive & ~(out.terminated | out.truncated)
+            return t + 1, out.state, out.obs, total, alive, key
 
-            init = (env_state, obs, jnp.zeros((num_episodes,), jnp.float32), jnp.ones((num_episodes,), bool))
-            (_, _, total, _), _ = jax.lax.scan(step, init, jax.random.split(k_run, env.max_episode_steps))
-            return jnp.mean(total)
-
-        k_s, k_g = jax.random.split(key)
-        return EvalMetrics(stochastic_return=episode_returns(k_s, False), greedy_return=episode_returns(k_g, True))
+        init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool), k_run)
+        total = jax.lax.while_loop(cond, body, init)[3]
+        return EvalMetrics(
+            stochastic_return=jnp.mean(total[:num_episodes]), greedy_return=jnp.mean(total[num_episodes:])
+        )
 
     return Trainer(
         config=config,

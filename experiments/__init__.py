@@ -1,0 +1,1 @@
+"""Experiment and benchmark entry points (``python -m experiments.<name>``)."""
