@@ -135,7 +135,7 @@ def test_short_cartpole_run_learns():
 
 
 def test_nonfinite_parameters_stop_the_run_and_are_reported(tmp_path):
-    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, **TINY)
+    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, actor_lr=1e30, **TINY)
     with pytest.raises(NonFiniteError, match=r"seed \d+, iteration \d+"):
         run_experiment(config, tmp_path / "bad", progress=False)
     summary = json.loads((tmp_path / "bad" / "summary.json").read_text())
