@@ -11,15 +11,30 @@ from sottac_jax.config import TrainConfig
 
 # Overrides of TrainConfig's field defaults, keyed by (env, method).
 DEFAULTS: dict[tuple[str, str], dict] = {
-    ("cartpole", "acgn2"): dict(actor_lr=10.0, damping=-1.0),
-    ("cartpole", "acgn1"): dict(actor_lr=1.0, damping=-1.0),
-    ("cartpole", "npg"): dict(actor_lr=1.0, damping=0.1),
-    ("cartpole", "vanilla"): dict(actor_lr=1.0),
+    # CartPole (measured, README): ACGN2 wants a large, decaying step, the
+    # paper's γ^t weight and the fast critic; the other three collapsed on
+    # 2-3 of 5 seeds with that critic (3e-3) and did best without γ^t and with
+    # a slower critic (1e-3).
+    ("cartpole", "acgn2"): dict(actor_lr=8.0, damping=-0.3, actor_schedule="linear"),
+    ("cartpole", "acgn1"): dict(
+        actor_lr=3.0, damping=-1.0, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3
+    ),
+    ("cartpole", "npg"): dict(
+        actor_lr=0.05, damping=0.01, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3
+    ),
+    ("cartpole", "vanilla"): dict(actor_lr=3.0, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3),
 }
 
 # Applied to every method of an env, under the per-method overrides.
 ENV_DEFAULTS: dict[str, dict] = {
-    "cartpole": dict(total_steps=300_000),
+    "cartpole": dict(total_steps=400_000, critic_epochs=4, critic_minibatches=4),
+    "reacher": dict(
+        total_steps=1_000_000,
+        num_envs=64,
+        rollout_steps=50,
+        normalize_obs=True,
+        eval_every=4,
+    ),
 }
 
 # Method defaults for environments without tuned values.
