@@ -74,7 +74,10 @@ class JaxDriver:
     def __init__(self, config: TrainConfig, env):
         self.config = config
         self.trainer = make_train(config, env)
-        self._init = jax.jit(jax.vmap(self.trainer.init))
+        # Seeds initialise one after another (lax.map, not vmap): on jaxlib 0.10 the
+        # orthogonal initialisers' batched QRs run side by side and can deadlock
+        # XLA:CPU's intra-op thread pool (every worker waits in ParallelBatchMap).
+        self._init = jax.jit(lambda keys: jax.lax.map(self.trainer.init, keys))
         self._chunk = jax.jit(jax.vmap(self.trainer.train_chunk), donate_argnums=0)
         self._eval = {}
 

@@ -1,0 +1,113 @@
+"""LunarLander on the host: raw vector-env stepping rate against the trainer's rate.
+
+    python -m experiments.bench_lunarlander                  # ACGN2, the paper's five seeds
+    python -m experiments.bench_lunarlander --method npg --workers 0 --repeats 3
+
+Both numbers use the same vector env configuration: ``seeds × num_envs``
+gymnasium envs over ``--workers`` processes (``sottac_jax.envs.host``). The
+raw rate steps it with uniformly random actions and nothing else; the
+trainer's rate is ``HostDriver.chunk`` in steady state (compile and a warm-up
+chunk excluded): per-step jitted ``act`` for all seeds plus one jitted update
+per iteration. Raw and trainer measurements alternate ``--repeats`` times, so
+that load from other processes hits both alike; the best of each is reported
+with every repeat listed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def raw_rate(env, num_envs: int, num_workers: int, steps: int, seed: int = 0) -> float:
+    """Env-steps/s of ``HostVectorEnv`` under random actions for ``steps`` vector steps."""
+    from sottac_jax.envs.host import HostVectorEnv
+
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    if space.discrete:
+        actions = rng.integers(0, space.num_actions, size=(steps, num_envs)).astype(np.int32)
+    else:
+        actions = rng.uniform(space.low, space.high, size=(steps, num_envs, space.action_dim)).astype(np.float32)
+    vec = HostVectorEnv(env, num_envs, num_workers)
+    try:
+        vec.reset([int(s) for s in rng.integers(0, 2**31, size=num_envs)])
+        for t in range(min(steps, 32)):
+            vec.step(actions[t])
+        start = time.perf_counter()
+        for t in range(steps):
+            vec.step(actions[t])
+        return steps * num_envs / (time.perf_counter() - start)
+    finally:
+        vec.close()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench_lunarlander", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--method", default="acgn2")
+    parser.add_argument("--env", default="lunarlander", help="a host env: lunarlander or gymnasium:<id>")
+    parser.add_argument("--seeds", type=int, default=5, help="number of seeds (the paper's first ones, then 0, 1, ...)")
+    parser.add_argument("--workers", type=int, default=None, help="env worker processes (0: in-process; default: auto)")
+    parser.add_argument("--chunks", type=int, default=2, help="timed chunks per trainer measurement")
+    parser.add_argument("--repeats", type=int, default=2, help="alternating raw/trainer measurements")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    from sottac_jax import envs
+    from sottac_jax.config import PAPER_SEEDS
+    from sottac_jax.defaults import default_config
+    from sottac_jax.envs.host import HostDriver
+    from sottac_jax.run import seed_keys
+
+    seeds = tuple(PAPER_SEEDS[: args.seeds]) + tuple(range(max(0, args.seeds - len(PAPER_SEEDS))))
+    config = default_config(args.env, args.method, seeds=seeds).validate()
+    env = envs.make_env(args.env)
+    driver = HostDriver(config, env, num_workers=args.workers)
+    total_envs = len(seeds) * config.num_envs
+    keys = seed_keys(seeds)
+    compile_s = driver.compile(keys)
+    workers = driver.vector_env.num_workers
+    print(
+        f"{config.env} / {config.method}: {len(seeds)} seeds x {config.num_envs} envs = {total_envs} envs, "
+        f"{workers} worker process(es); batch {config.rollout_steps} steps x {config.num_envs} envs "
+        f"per seed, {config.iterations_per_chunk} iterations per chunk; jax {jax.__version__} on {jax.devices()[0]}"
+    )
+    state = driver.init(keys)
+    state, _ = driver.chunk(state)  # warm-up
+    steps_per_chunk = total_envs * config.rollout_steps * config.iterations_per_chunk
+    raw_steps = config.rollout_steps * config.iterations_per_chunk * args.chunks
+
+    raws, trains, splits = [], [], []
+    for _ in range(args.repeats):
+        raws.append(raw_rate(env, total_envs, workers, raw_steps))
+        t0 = dataclass_copy(driver.timing)
+        start = time.perf_counter()
+        for _ in range(args.chunks):
+            state, metrics = driver.chunk(state)
+        elapsed = time.perf_counter() - start
+        trains.append(args.chunks * steps_per_chunk / elapsed)
+        splits.append(
+            (driver.timing.rollout_s - t0.rollout_s, driver.timing.update_s - t0.update_s, elapsed)
+        )
+    driver.close()
+
+    print(f"compile (incl. worker start) {compile_s:.1f} s")
+    print(f"{'repeat':>6} {'raw env-steps/s':>16} {'trainer env-steps/s':>20} {'ratio':>6}   rollout / update share")
+    for i, (r, t, (ro, up, el)) in enumerate(zip(raws, trains, splits)):
+        print(f"{i:>6} {r:>16,.0f} {t:>20,.0f} {t / r:>6.2f}   {ro / el:.0%} / {up / el:.0%}")
+    best_raw, best_train = max(raws), max(trains)
+    print(f"{'best':>6} {best_raw:>16,.0f} {best_train:>20,.0f} {best_train / best_raw:>6.2f}")
+    return 0
+
+
+def dataclass_copy(obj):
+    import dataclasses
+
+    return dataclasses.replace(obj)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""gymnasium environments (LunarLander-v3 and any other gymnasium id), stepped on the host.
+
+A ``GymnasiumEnv`` is a picklable description of a gymnasium id (what the
+trainer needs to build its policy and critic: ``obs_dim``, ``action_space``,
+``max_episode_steps``) plus the constructors of the real environments. It is
+not a ``JaxEnv``: the environments step in Python (Box2D for LunarLander),
+batched by ``sottac_jax.envs.host.HostDriver``, and only the update is jitted.
+
+gymnasium 1.x facts this relies on (checked against 1.3.0):
+
+- ``SyncVectorEnv``'s default ``AutoresetMode.NEXT_STEP`` answers the step
+  after an episode end with a reset and reward 0: a fake transition. With
+  ``AutoresetMode.SAME_STEP`` the env is reset inside the step that ended
+  the episode; the returned observation is already the new episode's first
+  one and the true last observation is ``info["final_obs"][i]`` (an object
+  array, masked by ``info["_final_obs"]``).
+- ``TimeLimit`` (added by ``gymnasium.make`` from the spec's
+  ``max_episode_steps``) sets ``truncated``; a step can be both terminated
+  and truncated, and then it counts as terminated (no bootstrap).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any
+
+import numpy as np
+
+from sottac_jax.envs.base import ActionSpace
+
+
+def _gym():
+    try:
+        import gymnasium
+    except ImportError as err:  # pragma: no cover - gymnasium is a dependency
+        raise ImportError(f"gymnasium environments need gymnasium: pip install 'gymnasium[box2d]' ({err})") from err
+    return gymnasium
+
+
+def _unknown_id_hint(env_id: str) -> str:
+    registry = _gym().envs.registration.registry
+    if env_id in registry:
+        hint = f"{env_id!r} is registered in gymnasium but could not be made"
+    else:
+        hint = f"{env_id!r} is not registered in gymnasium"
+    close = [c for c in difflib.get_close_matches(env_id, list(registry), n=5, cutoff=0.6) if c != env_id]
+    if close:
+        hint += f"; close matches: {', '.join(close)}"
+    return hint + " (gymnasium.pprint_registry() lists the ids; give one as gymnasium:<id>)"
+
+
+@dataclasses.dataclass(frozen=True)
+class GymnasiumEnv:
+    """Description of ``gymnasium.make(env_id, **make_kwargs)``.
+
+    ``action_start`` is the ``start`` of a ``Discrete`` space: the policy
+    samples ``0 … num_actions − 1`` and the env receives ``action +
+    action_start``. Box actions are clipped to the box before stepping (the
+    Gaussian policy's samples are not squashed).
+    """
+
+    env_id: str
+    name: str
+    obs_dim: int
+    action_space: ActionSpace
+    max_episode_steps: int
+    action_start: int = 0
+    make_kwargs: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def make(cls, env_id: str, name: str | None = None, max_episode_steps: int | None = None,
+             **make_kwargs) -> "GymnasiumEnv":
+        """Describe ``env_id``; ``ValueError`` for an unknown id or unsupported spaces.
+
+        ``max_episode_steps`` overrides the spec's time limit (required for an
+        id whose spec has none: evaluation runs every episode to its end).
+        """
+        gym = _gym()
+        from gymnasium import spaces
+
+        if max_episode_steps is not None:
+            make_kwargs["max_episode_steps"] = int(max_episode_steps)
+        try:
+            probe = gym.make(env_id, disable_env_checker=True, **make_kwargs)
+        except gym.error.DependencyNotInstalled as err:
+            raise ImportError(f"gymnasium:{env_id} needs an optional dependency: {err}") from err
+        except gym.error.Error as err:
+            raise ValueError(f"gymnasium id {env_id!r}: {err} ({_unknown_id_hint(env_id)})") from err
+        try:
+            obs_space, act_space = probe.observation_space, probe.action_space
+            limit = probe.spec.max_episode_steps if probe.spec is not None else None
+        finally:
+            probe.close()
+        if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+            raise ValueError(
+                f"gymnasium:{env_id} has observation space {obs_space}; only flat Box observations are supported"
+            )
+        if isinstance(act_space, spaces.Discrete):
+            action_space = ActionSpace(discrete=True, num_actions=int(act_space.n))
+            start = int(act_space.start)
+        elif isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
+            low = tuple(float(x) for x in act_space.low)
+            high = tuple(float(x) for x in act_space.high)
+            if not all(math.isfinite(x) for x in low + high):
+                raise ValueError(
+                    f"gymnasium:{env_id} has an unbounded action box {act_space}; the Gaussian policy "
+                    "scales its mean into [low, high] and needs finite bounds"
+                )
+            action_space = ActionSpace(discrete=False, action_dim=int(act_space.shape[0]), low=low, high=high)
+            start = 0
+        else:
+            raise ValueError(
+                f"gymnasium:{env_id} has action space {act_space}; only Discrete and 1-D Box are supported"
+            )
+        if limit is None:
+            raise ValueError(
+                f"gymnasium:{env_id} has no time limit in its spec; pass max_episode_steps=... to "
+                "GymnasiumEnv.make (evaluation runs each episode to its end)"
+            )
+        return cls(
+            env_id=env_id,
+            name=name or f"gymnasium:{env_id}",
+            obs_dim=int(obs_space.shape[0]),
+            action_space=action_space,
+            max_episode_steps=int(limit),
+            action_start=start,
+            make_kwargs=tuple(sorted(make_kwargs.items())),
+        )
+
+    def make_single(self):
+        """One ``gymnasium.Env`` (with its ``TimeLimit``)."""
+        # The spaces were checked when this description was made.
+        return _gym().make(self.env_id, disable_env_checker=True, **dict(self.make_kwargs))
+
+    def make_vector(self, num_envs: int):
+        """``num_envs`` copies in a ``SyncVectorEnv`` that resets in the same step (``info["final_obs"]``)."""
+        gym = _gym()
+        return gym.vector.SyncVectorEnv(
+            [self.make_single for _ in range(num_envs)],
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+            copy=False,
+        )
+
+    def to_env_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Policy actions ``[n, ...]`` as the env takes them (offset or clipped)."""
+        space = self.action_space
+        if space.discrete:
+            return np.asarray(actions, np.int64) + self.action_start
+        return np.clip(np.asarray(actions, np.float32), np.asarray(space.low, np.float32),
+                       np.asarray(space.high, np.float32))

@@ -1,0 +1,290 @@
+"""The gymnasium bridge: adapter, host vector env, HostDriver.
+
+The batches the host builds are compared step by step with a reference
+gymnasium env driven by the same seed and the same actions, so a reset
+transition in a batch, a wrong ``final_obs`` or a flag mix-up shows as a
+mismatch. Drivers are shared per module: each new one compiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import jax
+import numpy as np
+import pytest
+
+from sottac_jax import envs
+from sottac_jax.defaults import default_config
+from sottac_jax.envs.gymnasium_env import GymnasiumEnv
+from sottac_jax.envs.host import TRAIN_STREAM, HostDriver, HostVectorEnv, env_seeds
+from sottac_jax.run import seed_keys
+
+SHORT_LIMIT = 80  # LunarLander episodes end by crashes and by this limit under a near-uniform policy
+
+
+def small_config(**kw):
+    fields = dict(
+        seeds=(42, 100),
+        num_envs=3,
+        rollout_steps=160,
+        iterations_per_chunk=2,
+        critic_hidden=(16,),
+        critic_epochs=2,
+        eval_episodes=2,
+    )
+    fields.update(kw)
+    return default_config("lunarlander", "npg", **fields)
+
+
+@pytest.fixture(scope="module")
+def short_lander():
+    return GymnasiumEnv.make("LunarLander-v3", name="lunarlander-short", max_episode_steps=SHORT_LIMIT)
+
+
+@pytest.fixture(scope="module")
+def driver(short_lander):
+    d = HostDriver(small_config(), short_lander, num_workers=0)
+    yield d
+    d.close()
+
+
+# -- the adapter ---------------------------------------------------------------
+
+
+def test_lunarlander_spec_and_adapter():
+    spec = envs.get_spec("lunarlander")
+    assert spec.host and spec.policy == "linear_softmax"
+    env = spec.make()
+    assert isinstance(env, GymnasiumEnv)
+    assert (env.env_id, env.name, env.obs_dim, env.max_episode_steps) == ("LunarLander-v3", "lunarlander", 8, 1000)
+    assert env.action_space.discrete and env.action_space.num_actions == 4
+
+
+@pytest.mark.parametrize(
+    "name, obs_dim, discrete, n_or_dim, limit",
+    [("gymnasium:MountainCar-v0", 2, True, 3, 200), ("gymnasium:Pendulum-v1", 3, False, 1, 200)],
+)
+def test_prefixed_ids(name, obs_dim, discrete, n_or_dim, limit):
+    env = envs.make_env(name)
+    assert envs.get_spec(name).host
+    assert (env.obs_dim, env.action_space.discrete, env.max_episode_steps) == (obs_dim, discrete, limit)
+    assert (env.action_space.num_actions if discrete else env.action_space.action_dim) == n_or_dim
+    vec = env.make_vector(3)
+    obs, _ = vec.reset(seed=[0, 1, 2])
+    assert obs.shape == (3, obs_dim)
+    assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    vec.close()
+    if not discrete:
+        clipped = env.to_env_actions(np.array([[-5.0], [0.5], [7.0]]))
+        np.testing.assert_array_equal(clipped, [[-2.0], [0.5], [2.0]])
+
+
+def test_unknown_and_unsupported_ids():
+    with pytest.raises(ValueError, match="not registered in gymnasium.*LunarLander-v3"):
+        envs.make_env("gymnasium:Lunarlander-v3")
+    with pytest.raises(ValueError, match="flat Box observations"):
+        GymnasiumEnv.make("CarRacing-v3")
+    with pytest.raises(ValueError, match="unknown environment"):
+        envs.get_spec("lunar")
+
+
+def test_host_vector_env_matches_in_process_and_workers(short_lander):
+    n, steps = 5, 120
+    seeds = list(range(100, 100 + n))
+    actions = np.random.default_rng(0).integers(0, 4, size=(steps, n))
+    runs = []
+    for workers in (0, 2):
+        vec = HostVectorEnv(short_lander, n, num_workers=workers)
+        out = [vec.reset(seeds)]
+        for t in range(steps):
+            out.append(vec.step(actions[t]))
+        vec.close()
+        runs.append(out)
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    for a, b in zip(runs[0][1:], runs[1][1:]):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    first = runs[0][1]
+    assert first.obs.shape == (n, 8) and first.obs.dtype == np.float32 and first.reward.shape == (n,)
+
+
+# -- batches against a reference env -------------------------------------------
+
+
+def replay_reference(env_id, limit, seed, actions):
+    """Step one gymnasium env from ``seed`` with ``actions [T]``; reset (unseeded) at episode ends."""
+    ref = gym.make(env_id, max_episode_steps=limit)
+    obs, _ = ref.reset(seed=seed)
+    rows, t_in_episode, ret, episodes = [], 0, 0.0, []
+    for a in actions:
+        nxt, r, term, trunc, _ = ref.step(int(a))
+        rows.append((obs, r, term, trunc and not term, nxt, t_in_episode))
+        ret += r
+        t_in_episode += 1
+        obs = nxt
+        if term or trunc:
+            episodes.append((ret, t_in_episode))
+            obs, _ = ref.reset()
+            t_in_episode, ret = 0, 0.0
+    return rows, episodes
+
+
+def test_rollout_matches_reference_env_across_episode_ends(driver):
+    cfg = driver.config
+    keys = seed_keys(cfg.seeds)
+    state = driver.init(keys)
+    state, traj, ep = driver.rollout(state)
+    traj = jax.tree.map(np.asarray, traj)
+    s, t, n = len(cfg.seeds), cfg.rollout_steps, cfg.num_envs
+    assert traj.obs.shape == (s, t, n, 8) and traj.next_obs.shape == (s, t, n, 8)
+    assert traj.action.shape == traj.reward.shape == traj.time_index.shape == (s, t, n)
+    assert not (traj.terminated & traj.truncated).any()
+    assert traj.terminated.any() and traj.truncated.any(), "the rollout should see both kinds of episode end"
+    for si, key in enumerate(np.asarray(keys)):
+        seeds = env_seeds(key, n, TRAIN_STREAM)
+        returns, lengths, count = 0.0, 0.0, 0
+        for i in range(n):
+            rows, episodes = replay_reference("LunarLander-v3", SHORT_LIMIT, seeds[i], traj.action[si, :, i])
+            for step, (obs, r, term, trunc, nxt, t_idx) in enumerate(rows):
+                np.testing.assert_array_equal(traj.obs[si, step, i], np.float32(obs))
+                np.testing.assert_array_equal(traj.next_obs[si, step, i], np.float32(nxt))
+                assert traj.reward[si, step, i] == np.float32(r)
+                assert (traj.terminated[si, step, i], traj.truncated[si, step, i]) == (term, trunc)
+                assert traj.time_index[si, step, i] == t_idx
+            returns += sum(e[0] for e in episodes)
+            lengths += sum(e[1] for e in episodes)
+            count += len(episodes)
+        assert int(ep.count[si]) == count
+        np.testing.assert_allclose(ep.return_sum[si], returns, rtol=1e-5)
+        assert float(ep.length_sum[si]) == lengths
+    # Truncated steps end at the limit and bootstrap from the true last observation.
+    assert (traj.time_index[traj.truncated] == SHORT_LIMIT - 1).all()
+    assert (traj.time_index[traj.terminated] < SHORT_LIMIT).all()
+
+
+# -- determinism ---------------------------------------------------------------
+
+
+def run_driver(d, chunks=1):
+    state = d.init(seed_keys(d.config.seeds))
+    out = []
+    for _ in range(chunks):
+        state, metrics = d.chunk(state)
+        out.append(metrics)
+    ev = d.evaluate(state, d.config.eval_episodes)
+    return out, ev
+
+
+def test_same_seed_same_numbers(driver):
+    (m1,), ev1 = run_driver(driver)
+    (m2,), ev2 = run_driver(driver)
+    for name, a, b in zip(m1._fields, m1, m2):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    np.testing.assert_array_equal(ev1.stochastic_return, ev2.stochastic_return)
+    np.testing.assert_array_equal(ev1.greedy_return, ev2.greedy_return)
+    assert m1.mean_return.shape == (2, driver.config.iterations_per_chunk)
+    assert m1.finite.all() and (m1.episodes > 0).all()
+    assert np.isfinite(ev1.stochastic_return).all() and ev1.greedy_return.shape == (2,)
+
+
+def test_seed_alone_equals_seed_together(driver, short_lander):
+    """Rollouts (envs and action keys) are exactly per seed. The jitted update's lanes
+    are not bit-identical across different numbers of seeds (XLA reduces in another
+    order: ~1 ulp in θ after an actor step), so later numbers agree to float precision."""
+    alone = HostDriver(dataclasses.replace(driver.config, seeds=(100,)), short_lander, num_workers=0)
+    try:
+        both_state = driver.init(seed_keys(driver.config.seeds))
+        one_state = alone.init(seed_keys((100,)))
+        _, both, ep_both = driver.rollout(both_state)
+        _, one, ep_one = alone.rollout(one_state)
+        for name, a, b in zip(both._fields, both, one):
+            np.testing.assert_array_equal(a[1:], b, err_msg=name)
+        for a, b in zip(ep_both, ep_one):
+            np.testing.assert_array_equal(a[1:], b)
+        (m_both,), ev_both = run_driver(driver)
+        (m_one,), ev_one = run_driver(alone)
+    finally:
+        alone.close()
+    np.testing.assert_array_equal(m_both.episodes[1:], m_one.episodes)
+    for name, a, b in zip(m_both._fields, m_both, m_one):
+        np.testing.assert_allclose(a[1:], b, rtol=1e-4, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(ev_both.stochastic_return[1:], ev_one.stochastic_return, rtol=1e-4)
+    np.testing.assert_allclose(ev_both.greedy_return[1:], ev_one.greedy_return, rtol=1e-4)
+
+
+def test_copied_lanes_share_envs(driver):
+    """``run`` runs a lone seed beside a copy of itself: the copy steps no envs of its own."""
+    _, mixed, _ = driver.rollout(driver.init(seed_keys((42, 100))))
+    state = driver.init(seed_keys((42, 42)))
+    assert driver.vector_env.num_envs == driver.config.num_envs
+    _, traj, ep = driver.rollout(state)
+    for name, x, y in zip(traj._fields, traj, mixed):
+        np.testing.assert_array_equal(x[0], x[1], err_msg=name)
+        np.testing.assert_array_equal(x[0], y[0], err_msg=name)
+    np.testing.assert_array_equal(ep.count[0], ep.count[1])
+    ev = driver.evaluate(state, 2)
+    assert ev.stochastic_return[0] == ev.stochastic_return[1]
+
+
+def test_continuous_actions_pendulum():
+    """A Box-action env through the same bridge: never terminates, truncates at 200."""
+    env = envs.make_env("gymnasium:Pendulum-v1")
+    cfg = default_config(
+        "gymnasium:Pendulum-v1", "vanilla", seeds=(7,), num_envs=2, rollout_steps=210, iterations_per_chunk=1,
+        critic_hidden=(8,), policy_hidden=(8,), critic_epochs=1, eval_episodes=1,
+    )
+    d = HostDriver(cfg, env, num_workers=0)
+    state = d.init(seed_keys(cfg.seeds))
+    state, traj, ep = d.rollout(state)
+    assert traj.action.shape == (1, 210, 2, 1) and traj.action.dtype == np.float32
+    assert not traj.terminated.any()
+    assert traj.truncated.sum() == 2 and (traj.time_index[traj.truncated] == 199).all()
+    assert int(ep.count[0]) == 2
+    end = np.argwhere(traj.truncated[0])[0]
+    t, i = int(end[0]), int(end[1])
+    # The step after the end starts a new episode; next_obs of the end is the old one's last state.
+    assert traj.time_index[0, t + 1, i] == 0
+    assert not np.array_equal(traj.next_obs[0, t, i], traj.obs[0, t + 1, i])
+    np.testing.assert_array_equal(traj.next_obs[0, t - 1, i], traj.obs[0, t, i])
+    state, metrics = d._update(state, traj, ep)
+    assert bool(np.asarray(metrics.finite).all())
+    ev = d.evaluate(state, 1)
+    assert ev.stochastic_return.shape == (1,) and np.isfinite(ev.greedy_return).all()
+    d.close()
+
+
+# -- learning ------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["acgn2", "npg"])
+def test_lunarlander_learns(method):
+    cfg = default_config("lunarlander", method, seeds=(42,), total_steps=200_000)
+    d = HostDriver(cfg, envs.make_env("lunarlander"))
+    state = d.init(seed_keys(cfg.seeds))
+    before = float(d.evaluate(state, 16).stochastic_return[0])
+    for _ in range(cfg.num_chunks):
+        state, metrics = d.chunk(state)
+        assert metrics.finite.all()
+    after = float(d.evaluate(state, 16).stochastic_return[0])
+    d.close()
+    assert after > before + 60.0, (before, after)
+
+
+def test_run_experiment_end_to_end(tmp_path, monkeypatch):
+    """The host loop of ``sottac_jax.run`` drives HostDriver and writes its files."""
+    from sottac_jax.envs.host import WORKERS_ENV_VAR
+    from sottac_jax.run import run_experiment
+
+    monkeypatch.setenv(WORKERS_ENV_VAR, "0")  # no worker start-up in a unit test
+
+    cfg = default_config(
+        "lunarlander", "acgn2", seeds=(42,), num_envs=2, rollout_steps=16, total_steps=64,
+        iterations_per_chunk=2, critic_hidden=(8,), critic_epochs=1, eval_episodes=1, final_eval_episodes=16,
+    )
+    summary = run_experiment(cfg, tmp_path / "run", progress=False)
+    assert summary["status"] == "ok" and summary["env_steps_per_seed"] == 64
+    assert np.isfinite(summary["mean_final_return"])
+    assert (tmp_path / "run" / "metrics.csv").exists()
