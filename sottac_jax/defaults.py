@@ -23,11 +23,30 @@ DEFAULTS: dict[tuple[str, str], dict] = {
         actor_lr=0.05, damping=0.01, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3
     ),
     ("cartpole", "vanilla"): dict(actor_lr=3.0, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3),
+    # LunarLander (measured: 1M steps, seeds 42 and 100, then the paper's five;
+    # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
+    # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
+    # batch minimum (the rewards are not: shifting them pays for staying alive).
+    ("lunarlander", "acgn2"): dict(actor_lr=30.0, damping=-10.0, q_baseline="batch_min"),
+    ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
+    ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
+    ("lunarlander", "vanilla"): dict(actor_lr=1.0),
 }
 
 # Applied to every method of an env, under the per-method overrides.
 ENV_DEFAULTS: dict[str, dict] = {
     "cartpole": dict(total_steps=400_000, critic_epochs=4, critic_minibatches=4),
+    # No γ^t occupancy weight: late landing states would get almost no weight.
+    # 32 envs per seed (batch 4096) gave every method steadier curvature and
+    # gradients than 16, and halves the per-step cost of the host loop.
+    "lunarlander": dict(
+        total_steps=1_000_000,
+        num_envs=32,
+        normalize_obs=True,
+        occupancy_weight=False,
+        actor_schedule="linear",
+        eval_every=4,
+    ),
     "reacher": dict(
         total_steps=1_000_000,
         num_envs=64,
