@@ -27,7 +27,7 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
     # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
     # batch minimum (the rewards are not: shifting them pays for staying alive).
-    ("lunarlander", "acgn2"): dict(actor_lr=30.0, damping=-10.0, q_baseline="batch_min"),
+    ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0, q_baseline="batch_min"),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     ("lunarlander", "vanilla"): dict(actor_lr=1.0),
