@@ -5,6 +5,11 @@ Every policy is a frozen dataclass of static hyperparameters with pure methods
 - ``init(key) -> params``
 - ``log_prob(params, obs, action) -> []`` for one sample (callers vmap),
 - ``sample(params, obs, key) -> action``, ``mode(params, obs) -> action``,
+- ``noise(key, shape) -> [*shape, k]`` and ``sample_from_noise(params, obs,
+  noise) -> action``: the same sample, with its randomness drawn apart
+  (``sample`` is exactly ``sample_from_noise(params, obs, noise(key))``), so
+  that a rollout can draw all of its noise in one call before its sequential
+  loop rather than one small random draw per step,
 - ``entropy(params, obs) -> []``.
 
 ``log_prob`` for one sample is what ``sottac_jax.curvature`` differentiates.
@@ -55,8 +60,16 @@ class LinearSoftmax:
     def log_prob(self, params: Params, obs: chex.Array, action: chex.Array) -> chex.Array:
         return jax.nn.log_softmax(self.logits(params, obs))[action]
 
+    def noise(self, key: chex.PRNGKey, shape: tuple[int, ...] = ()) -> chex.Array:
+        """Gumbel noise ``[*shape, num_actions]``."""
+        return jax.random.gumbel(key, (*shape, self.num_actions), jnp.float32)
+
+    def sample_from_noise(self, params: Params, obs: chex.Array, noise: chex.Array) -> chex.Array:
+        """Gumbel-max: ``argmax(logits + g)`` is distributed as ``π(·|s)``."""
+        return jnp.argmax(self.logits(params, obs) + noise)
+
     def sample(self, params: Params, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
-        return jax.random.categorical(key, self.logits(params, obs))
+        return self.sample_from_noise(params, obs, self.noise(key))
 
     def mode(self, params: Params, obs: chex.Array) -> chex.Array:
         return jnp.argmax(self.logits(params, obs))
@@ -137,9 +150,17 @@ class GaussianMLP:
         z = (action - mean) / std
         return jnp.sum(-0.5 * z**2 - jnp.log(std) - _LOG_SQRT_2PI)
 
-    def sample(self, params: Params, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
+    def noise(self, key: chex.PRNGKey, shape: tuple[int, ...] = ()) -> chex.Array:
+        """Standard normal noise ``[*shape, action_dim]``."""
+        return jax.random.normal(key, (*shape, self.action_dim), jnp.float32)
+
+    def sample_from_noise(self, params: Params, obs: chex.Array, noise: chex.Array) -> chex.Array:
+        """``μ(s) + σ(s) ε``."""
         mean, std = self.mean_std(params, obs)
-        return mean + std * jax.random.normal(key, mean.shape, mean.dtype)
+        return mean + std * noise.astype(mean.dtype)
+
+    def sample(self, params: Params, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
+        return self.sample_from_noise(params, obs, self.noise(key))
 
     def mode(self, params: Params, obs: chex.Array) -> chex.Array:
         return self.mean_std(params, obs)[0]

@@ -28,6 +28,7 @@ import optax
 
 from sottac_jax import critics, methods
 from sottac_jax.config import TrainConfig
+from sottac_jax.envs.base import auto_reset
 from sottac_jax.policies import GaussianMLP, LinearSoftmax
 
 Params = Any
@@ -204,8 +205,11 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
     def act(state: TrainState, obs: chex.Array, key: chex.PRNGKey) -> chex.Array:
         """Sample actions ``[N, ...]`` for raw observations ``obs [N, obs_dim]``."""
-        keys = jax.random.split(key, obs.shape[0])
-        return jax.vmap(policy.sample, in_axes=(None, 0, 0))(state.policy_params, normalize_obs(state, obs), keys)
+        return act_from_noise(state, obs, policy.noise(key, (obs.shape[0],)))
+
+    def act_from_noise(state: TrainState, obs: chex.Array, noise: chex.Array) -> chex.Array:
+        sample = jax.vmap(policy.sample_from_noise, in_axes=(None, 0, 0))
+        return sample(state.policy_params, normalize_obs(state, obs), noise)
 
     def normalize_obs(state: TrainState, obs):
         return normalize(state.obs_stats, obs) if config.normalize_obs else obs
@@ -241,11 +245,23 @@ def make_train(config: TrainConfig, env) -> Trainer:
         return init_learner(key).replace(env=carry)
 
     def rollout(state: TrainState, key: chex.PRNGKey) -> tuple[EnvCarry, Transition, EpisodeStats]:
-        def step(carry, step_key):
+        # All of the rollout's randomness is drawn here, [T, N, ...] at once: on
+        # XLA:CPU one small draw per step inside the loop cost about as much as
+        # the environments themselves.
+        k_noise, k_env, k_reset = jax.random.split(key, 3)
+        noise = policy.noise(k_noise, (horizon, n_envs))
+        env_keys = jax.random.split(k_env, (horizon, n_envs))
+        fresh = jax.vmap(jax.vmap(env.reset))(jax.random.split(k_reset, (horizon, n_envs))) if env.bulk_reset else None
+
+        def step(carry, xs):
             env_carry, ep = carry
-            k_act, k_env = jax.random.split(step_key)
-            action = act(state, env_carry.obs, k_act)
-            out = jax.vmap(env.step)(jax.random.split(k_env, n_envs), env_carry.state, action)
+            noise_t, keys_t, fresh_t = xs
+            action = act_from_noise(state, env_carry.obs, noise_t)
+            if env.bulk_reset:
+                stepped = jax.vmap(env.transition)(keys_t, env_carry.state, action)
+                out = jax.vmap(auto_reset)(stepped, *fresh_t)
+            else:
+                out = jax.vmap(env.step)(keys_t, env_carry.state, action)
             ret = env_carry.episode_return + out.reward
             length = env_carry.episode_length + 1
             done = out.terminated | out.truncated
@@ -272,7 +288,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
             return (env_carry, ep), transition
 
         zero = EpisodeStats(jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
-        (env_carry, ep), traj = jax.lax.scan(step, (state.env, zero), jax.random.split(key, horizon))
+        (env_carry, ep), traj = jax.lax.scan(step, (state.env, zero), (noise, env_keys, fresh))
         return env_carry, traj, ep
 
     def critic_update(params, opt_state, obs_t, r_t, term_t, obs_tp1, key):
@@ -393,7 +409,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
             sampled = act(state, obs, k_act)
             modes = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, normalize_obs(state, obs))
             action = jnp.where(greedy.reshape((n,) + (1,) * (modes.ndim - 1)), modes, sampled)
-            out = jax.vmap(env.step)(jax.random.split(k_env, n), env_state, action)
+            # No resets: an ended episode is masked out until every one has ended.
+            out = jax.vmap(env.transition)(jax.random.split(k_env, n), env_state, action)
             total = total + jnp.where(alive, out.reward, 0.0)
             alive = alive & ~(out.terminated | out.truncated)
             return t + 1, out.state, out.obs, total, alive, key

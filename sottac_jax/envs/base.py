@@ -7,6 +7,13 @@ the next action is taken, ``final_obs`` is the true ``s_{t+1}`` of this
 transition (the last observation of the episode when it ended), and
 ``terminated`` / ``truncated`` are kept apart so that the critic bootstraps
 through truncation and not through termination.
+
+``transition`` is the same step without the reset (``obs == final_obs``);
+``auto_reset`` is the one place where a finished episode is swapped for a
+fresh one. An env whose resets are cheap sets ``bulk_reset``: the trainer
+then draws a rollout's resets (``T × N`` of them) in one vectorised call
+before its sequential loop, because one small random draw per step costs
+XLA:CPU far more than the same draws made together.
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ import dataclasses
 from typing import Any, Callable, NamedTuple, Protocol
 
 import chex
+import jax
+import jax.numpy as jnp
 
 
 class EnvStep(NamedTuple):
@@ -46,12 +55,28 @@ class JaxEnv(Protocol):
     obs_dim: int
     action_space: ActionSpace
     max_episode_steps: int
+    bulk_reset: bool
 
     def reset(self, key: chex.PRNGKey) -> tuple[Any, chex.Array]:
         """``key -> (state, obs [obs_dim])``."""
 
+    def transition(self, key: chex.PRNGKey, state: Any, action: chex.Array) -> EnvStep:
+        """One step without reset (``obs`` is ``final_obs``); ``key`` for stochastic dynamics."""
+
     def step(self, key: chex.PRNGKey, state: Any, action: chex.Array) -> EnvStep:
-        """One step with automatic reset."""
+        """One step with automatic reset from ``reset(key)``."""
+
+
+def auto_reset(stepped: EnvStep, fresh_state: Any, fresh_obs: chex.Array) -> EnvStep:
+    """Where the episode of ``stepped`` ended, continue from the fresh state.
+
+    ``final_obs`` keeps the true last observation. The fresh state is cast to
+    reset state's dtypes, which a rollout's ``lax.scan`` carry starts from
+    (brax's ``step`` can return wider dtypes than its ``reset``).
+    """
+    done = stepped.terminated | stepped.truncated
+    state = jax.tree.map(lambda r, s: jnp.where(done, r, s).astype(r.dtype), fresh_state, stepped.state)
+    return stepped._replace(state=state, obs=jnp.where(done, fresh_obs, stepped.obs))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,7 +19,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.base import ActionSpace, EnvStep
+from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
 
 
 def _brax_names() -> list[str]:
@@ -49,8 +49,11 @@ class BraxEnv:
     ``state`` is brax's ``State`` (pipeline state, obs, reward, done, metrics,
     info); ``reset`` and ``step`` return states of identical pytree structure
     and dtypes, so that ``step`` can be the body of a ``lax.scan``. Actions
-    are clipped to brax's ``[-1, 1]``.
+    are clipped to brax's ``[-1, 1]``. An MJX reset is a forward pass of the
+    physics, too heavy to draw ``T × N`` of in bulk: ``step`` resets per step.
     """
+
+    bulk_reset = False
 
     env_id: str
     env: Any
@@ -89,28 +92,30 @@ class BraxEnv:
         state = self.env.reset(_raw_key(key))
         return state, state.obs.astype(jnp.float32)
 
+    def transition(self, key: chex.PRNGKey, state, action) -> EnvStep:
+        """One step, no reset (MJX dynamics are deterministic: ``key`` is unused)."""
+        del key
+        stepped = self.env.step(_copy(state), jnp.clip(action, -1.0, 1.0))
+        done = stepped.done > 0
+        truncated = stepped.info["truncation"] > 0
+        obs = stepped.obs.astype(jnp.float32)
+        return EnvStep(
+            state=stepped,
+            obs=obs,
+            reward=jnp.asarray(stepped.reward, jnp.float32),
+            terminated=done & ~truncated,
+            truncated=truncated,
+            final_obs=obs,
+        )
+
     def step(self, key: chex.PRNGKey, state, action) -> EnvStep:
         """One step; a finished episode restarts from ``reset(key)``.
 
         The reset is computed on every step and selected where the episode
         ended (under ``vmap`` a ``lax.cond`` would run both branches anyway).
         """
-        action = jnp.clip(action, -1.0, 1.0)
-        stepped = self.env.step(_copy(state), action)
+        stepped = self.transition(key, state, action)
         # The reset runs after the step, not beside it: on jaxlib 0.10 batched LAPACK
         # calls (MJX's Cholesky) that run side by side can deadlock XLA:CPU's thread pool.
         key, stepped = jax.lax.optimization_barrier((key, stepped))
-        done = stepped.done > 0
-        truncated = stepped.info["truncation"] > 0
-        fresh, _ = self.reset(key)
-        # Cast to the reset state's dtypes so the scan carry keeps one type.
-        next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s).astype(r.dtype), fresh, stepped)
-        final_obs = stepped.obs.astype(jnp.float32)
-        return EnvStep(
-            state=next_state,
-            obs=next_state.obs.astype(jnp.float32),
-            reward=jnp.asarray(stepped.reward, jnp.float32),
-            terminated=done & ~truncated,
-            truncated=truncated,
-            final_obs=final_obs,
-        )
+        return auto_reset(stepped, *self.reset(key))

@@ -6,19 +6,24 @@ import dataclasses
 from typing import Any
 
 import chex
+import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.base import ActionSpace, EnvStep
+from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GymnaxEnv:
     """Adapter over ``gymnax.make(env_id)``.
 
-    gymnax 1.0's ``step`` returns ``(obs, state, reward, terminated,
-    truncated, info)``, resets automatically, and puts the pre-reset
-    observation in ``info["final_observation"]``.
+    ``transition`` is gymnax's ``step_env`` (no reset) with gymnax 1.0's
+    time-limit flag ``is_truncated``; ``step`` adds the reset as gymnax's own
+    ``step`` does, through ``base.auto_reset``. Resets are cheap (a few
+    uniform draws), so the trainer draws them in bulk.
     """
+
+    bulk_reset = True
+
 
     env_id: str
     env: Any
@@ -63,17 +68,26 @@ class GymnaxEnv:
 
     def reset(self, key: chex.PRNGKey):
         obs, state = self.env.reset(key, self.params)
+        # gymnax builds some fields from Python scalars (weakly typed); a stepped
+        # state's are strong, and a scan carry must keep one type.
+        state = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), state)
         return state, obs.astype(jnp.float32)
 
-    def step(self, key: chex.PRNGKey, state, action) -> EnvStep:
+    def transition(self, key: chex.PRNGKey, state, action) -> EnvStep:
         if not self.action_space.discrete:
             action = jnp.clip(action, jnp.asarray(self.action_space.low), jnp.asarray(self.action_space.high))
-        obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, self.params)
+        obs, state, reward, terminated, _ = self.env.step_env(key, state, action, self.params)
+        terminated = jnp.asarray(terminated, bool)
+        obs = obs.astype(jnp.float32)
         return EnvStep(
             state=state,
-            obs=obs.astype(jnp.float32),
+            obs=obs,
             reward=jnp.asarray(reward, jnp.float32),
-            terminated=jnp.asarray(terminated, bool),
-            truncated=jnp.asarray(truncated, bool) & ~jnp.asarray(terminated, bool),
-            final_obs=info["final_observation"].astype(jnp.float32),
+            terminated=terminated,
+            truncated=jnp.asarray(self.env.is_truncated(state, self.params), bool) & ~terminated,
+            final_obs=obs,
         )
+
+    def step(self, key: chex.PRNGKey, state, action) -> EnvStep:
+        k_step, k_reset = jax.random.split(key)
+        return auto_reset(self.transition(k_step, state, action), *self.reset(k_reset))
