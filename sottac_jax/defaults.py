@@ -27,7 +27,7 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
     # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
     # batch minimum (the rewards are not: shifting them pays for staying alive).
-    ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0, q_baseline="batch_min"),
+    ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     ("lunarlander", "vanilla"): dict(actor_lr=1.0),
@@ -66,8 +66,12 @@ METHOD_FALLBACKS: dict[str, dict] = {
 
 
 def default_overrides(env: str, method: str) -> dict:
-    """The merged overrides for ``(env, method)``."""
-    out = dict(ENV_DEFAULTS.get(env, {}))
+    """The merged overrides for ``(env, method)``: the registry's ACGN2 Q shift,
+    then the env's shared values, then the (env, method) ones."""
+    from sottac_jax import envs
+
+    out = {"q_baseline": envs.get_spec(env).q_baseline} if method == "acgn2" else {}
+    out.update(ENV_DEFAULTS.get(env, {}))
     out.update(DEFAULTS.get((env, method), METHOD_FALLBACKS.get(method, {})))
     return out
 

@@ -252,3 +252,32 @@ def test_gaussian_float32_by_default():
 def test_gaussian_invalid_std_range(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GaussianMLP(obs_dim=3, action_dim=2, **kwargs)
+
+
+@pytest.mark.parametrize("kind", ["softmax", "gaussian"])
+def test_noise_drawn_in_bulk_samples_the_policy(kind):
+    """The rollout's path: one ``noise(key, (n,))`` call, then ``sample_from_noise`` per sample."""
+    if kind == "softmax":
+        policy = LinearSoftmax(obs_dim=3, num_actions=3)
+        params = _softmax_params(policy, seed=6)
+    else:
+        policy = _gaussian()
+        params = _gaussian_params(policy, seed=6)
+    obs = jnp.asarray([0.3, -0.1, 0.7])
+    key = jax.random.key(4)
+    # sample(key) is exactly sample_from_noise(noise(key)).
+    np.testing.assert_array_equal(
+        np.asarray(policy.sample(params, obs, key)),
+        np.asarray(policy.sample_from_noise(params, obs, policy.noise(key))),
+    )
+    n = 20000
+    noise = policy.noise(jax.random.key(5), (n,))
+    chex.assert_shape(noise, (n, 3 if kind == "softmax" else 2))
+    samples = np.asarray(jax.vmap(policy.sample_from_noise, in_axes=(None, None, 0))(params, obs, noise))
+    if kind == "softmax":
+        p = np.exp([float(policy.log_prob(params, obs, a)) for a in range(3)])
+        np.testing.assert_allclose(np.bincount(samples, minlength=3) / n, p, atol=0.015)
+    else:
+        mean, std = (np.asarray(x) for x in policy.mean_std(params, obs))
+        np.testing.assert_allclose(samples.mean(0), mean, atol=4 * std.max() / np.sqrt(n))
+        np.testing.assert_allclose(samples.std(0), std, rtol=0.03)

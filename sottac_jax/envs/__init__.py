@@ -2,7 +2,10 @@
 
 ``get_spec(name)`` validates a name without building anything (nor
 importing the optional dependency); ``make_env(name)`` builds it. Named
-environments carry their default policy and return threshold;
+environments carry their default policy, return threshold and ACGN2's
+shift of its Q weights (shifting ``Q̂`` rather than the rewards: a constant
+added to every reward pays the agent for staying alive, and changes the task
+wherever episodes can end early);
 ``gymnax:<id>``, ``brax:<name>`` and ``gymnasium:<id>`` reach any
 environment of those libraries through the same adapters.
 """
@@ -36,6 +39,8 @@ ENVS: dict[str, EnvSpec] = {
         policy="linear_softmax",
         return_threshold=475.0,
         description="gymnax CartPole-v1, 500-step limit",
+        q_baseline_reason="rewards are all +1, but Q̂ = 1 + γV̂ is a critic's estimate and is negative "
+        "while V̂ is untrained: the batch-minimum shift keeps every weight non-negative",
     ),
     "lunarlander": EnvSpec(
         name="lunarlander",
@@ -44,6 +49,8 @@ ENVS: dict[str, EnvSpec] = {
         return_threshold=200.0,
         host=True,
         description="gymnasium LunarLander-v3 (Box2D) on the host, bridged to the jitted update",
+        q_baseline_reason="rewards of both signs (shaping, -100 for a crash, +100 for landing): "
+        "Q̂ shifted so the batch minimum is 0",
     ),
     "reacher": EnvSpec(
         name="reacher",
@@ -51,6 +58,8 @@ ENVS: dict[str, EnvSpec] = {
         policy="gaussian_mlp",
         return_threshold=None,
         description="brax/MJX reacher, 50-step episodes (as gymnasium Reacher-v5)",
+        q_baseline_reason="every reward is negative (distance and control costs), so every Q is: "
+        "Q̂ shifted so the batch minimum is 0",
     ),
     "humanoid": EnvSpec(
         name="humanoid",
@@ -58,6 +67,8 @@ ENVS: dict[str, EnvSpec] = {
         policy="gaussian_mlp",
         return_threshold=None,
         description="brax/MJX humanoid, 1000-step episodes",
+        q_baseline_reason="+5 a step for staying upright makes Q mostly positive, but control costs "
+        "and falls can push Q̂ below 0: Q̂ shifted so the batch minimum is 0",
     ),
 }
 

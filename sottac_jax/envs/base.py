@@ -86,7 +86,10 @@ class EnvSpec:
     ``make`` builds the env (importing its optional dependency then).
     ``return_threshold`` is the score at which the task counts as solved
     (``None`` where there is none). ``host`` marks environments that step on
-    the host (gymnasium) rather than inside the jitted scan.
+    the host (gymnasium) rather than inside the jitted scan. ``q_baseline``
+    is ACGN2's default shift of its ``Q̂`` weights, which must be
+    non-negative for ``H2`` to be negative semi-definite (paper §3.2);
+    ``q_baseline_reason`` says why it suits the env.
     """
 
     name: str
@@ -95,3 +98,5 @@ class EnvSpec:
     return_threshold: float | None
     host: bool = False
     description: str = ""
+    q_baseline: str = "batch_min"
+    q_baseline_reason: str = "rewards of unknown sign: Q̂ shifted so the batch minimum is 0"
