@@ -49,7 +49,9 @@ class TrainConfig:
     q_baseline: str = _field("batch_min", "ACGN2 Q weights: none, or batch_min (shift so the batch minimum is 0)")
     critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)")
     critic_epochs: int = _field(10, "critic TD(0) passes over each batch, before the actor step")
-    critic_minibatches: int = _field(1, "minibatches per critic pass")
+    critic_minibatches: int = _field(
+        1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env"
+    )
     critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
     policy_hidden: tuple[int, ...] = _field((64, 64), "Gaussian MLP policy widths (continuous actions)")
     std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation")
@@ -126,10 +128,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.final_eval_episodes < 16:
             raise ValueError(f"final_eval_episodes must be >= 16, got {self.final_eval_episodes}")
-        if self.batch_size % self.critic_minibatches:
+        if self.rollout_steps % self.critic_minibatches:
             raise ValueError(
-                f"critic_minibatches ({self.critic_minibatches}) must divide the batch "
-                f"num_envs x rollout_steps = {self.batch_size}"
+                f"critic_minibatches ({self.critic_minibatches}) must divide rollout_steps "
+                f"({self.rollout_steps}): a minibatch is a set of time steps of every env"
             )
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")

@@ -11,18 +11,20 @@ from sottac_jax.config import TrainConfig
 
 # Overrides of TrainConfig's field defaults, keyed by (env, method).
 DEFAULTS: dict[tuple[str, str], dict] = {
-    # CartPole (measured, README): ACGN2 wants a large, decaying step, the
-    # paper's γ^t weight and the fast critic; the other three collapsed on
-    # 2-3 of 5 seeds with that critic (3e-3) and did best without γ^t and with
-    # a slower critic (1e-3).
-    ("cartpole", "acgn2"): dict(actor_lr=8.0, damping=-0.3, actor_schedule="linear"),
+    # CartPole (measured, README; the env's shared critic is in ENV_DEFAULTS).
+    # ACGN2 wants a large, decaying step and the paper's γ^t weight. With
+    # rewards scaled by 0.1, λ = −0.03 is the λ = −0.3 of unscaled rewards
+    # (0.1·H2 + λI = 0.1·(H2 + 10λI)).
+    ("cartpole", "acgn2"): dict(actor_lr=6.0, damping=-0.03, actor_schedule="linear"),
+    # NPG, ACGN1 and vanilla do better without γ^t; vanilla and ACGN1 also with
+    # a slower critic (at 1e-2 two or three of five seeds fell back to ~200).
     ("cartpole", "acgn1"): dict(
-        actor_lr=3.0, damping=-1.0, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3
+        actor_lr=4.5, damping=-0.3, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3
     ),
-    ("cartpole", "npg"): dict(
-        actor_lr=0.05, damping=0.01, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3
+    ("cartpole", "npg"): dict(actor_lr=1.0, damping=0.01, actor_schedule="linear", occupancy_weight=False),
+    ("cartpole", "vanilla"): dict(
+        actor_lr=15.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3
     ),
-    ("cartpole", "vanilla"): dict(actor_lr=3.0, actor_schedule="linear", occupancy_weight=False, critic_lr=1e-3),
     # LunarLander (measured: 1M steps, seeds 42 and 100, then the paper's five;
     # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
     # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
@@ -35,7 +37,19 @@ DEFAULTS: dict[tuple[str, str], dict] = {
 
 # Applied to every method of an env, under the per-method overrides.
 ENV_DEFAULTS: dict[str, dict] = {
-    "cartpole": dict(total_steps=400_000, critic_epochs=4, critic_minibatches=4),
+    # A 16-16 critic taking 16 Adam steps of 128 samples (one pass) per batch,
+    # on rewards scaled by 0.1 so that V (up to 1/(1−γ) = 100 unscaled) is
+    # within reach of Adam's steps: as sample-efficient as four passes of a
+    # 64-64 critic on raw rewards, at a tenth of the cost.
+    "cartpole": dict(
+        total_steps=400_000,
+        critic_hidden=(16, 16),
+        critic_lr=1e-2,
+        critic_epochs=1,
+        critic_minibatches=16,
+        reward_scale=0.1,
+        eval_every=2,  # every 16,384 x 2 steps: evaluation was ~15% of the run at every chunk
+    ),
     # No γ^t occupancy weight: late landing states would get almost no weight.
     # 32 envs per seed (batch 4096) gave every method steadier curvature and
     # gradients than 16, and halves the per-step cost of the host loop.

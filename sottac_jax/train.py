@@ -291,20 +291,28 @@ def make_train(config: TrainConfig, env) -> Trainer:
         (env_carry, ep), traj = jax.lax.scan(step, (state.env, zero), (noise, env_keys, fresh))
         return env_carry, traj, ep
 
-    def critic_update(params, opt_state, obs_t, r_t, term_t, obs_tp1, key):
+    def critic_update(params, opt_state, obs, reward, terminated, next_obs, key):
+        """``critic_epochs`` Adam passes of TD(0) over a batch of ``[T, N, ...]`` arrays.
+
+        Each pass shuffles the rollout's ``T`` time steps and splits them into
+        ``critic_minibatches`` minibatches, each holding every env's transitions
+        at its time steps: a permutation of ``T`` rather than of ``T × N``
+        samples, because XLA:CPU sorts (which ``permutation`` is) cost more than
+        the critic's own gradients at this size.
+        """
         loss_grad = jax.value_and_grad(
             lambda p, o, r, d, o2: critics.critic_loss(critic, p, o, r, d, o2, gamma)
         )
         n_mb = config.critic_minibatches
+        data = (obs, reward, terminated, next_obs)
 
         def epoch(carry, epoch_key):
             params, opt_state = carry
-            data = (obs_t, r_t, term_t, obs_tp1)
+            batch = data
             if n_mb > 1:
-                perm = jax.random.permutation(epoch_key, obs_t.shape[0])
-                data = jax.tree.map(lambda x: x[perm].reshape((n_mb, -1) + x.shape[1:]), data)
-            else:
-                data = jax.tree.map(lambda x: x[None], data)
+                perm = jax.random.permutation(epoch_key, obs.shape[0])
+                batch = jax.tree.map(lambda x: x[perm], batch)
+            batch = jax.tree.map(lambda x: x.reshape((n_mb, -1) + x.shape[2:]), batch)
 
             def minibatch(carry, mb):
                 params, opt_state = carry
@@ -312,7 +320,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
                 updates, opt_state = critic_opt.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), loss
 
-            (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), data)
+            (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), batch)
             return (params, opt_state), jnp.mean(losses)
 
         (params, opt_state), losses = jax.lax.scan(
@@ -323,13 +331,24 @@ def make_train(config: TrainConfig, env) -> Trainer:
     def update(state: TrainState, traj: Transition, ep: EpisodeStats) -> tuple[TrainState, IterationMetrics]:
         """Critic then actor on one batch ``traj [T, N, ...]``."""
         key, k_critic = jax.random.split(state.key)
-        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
-        obs_t = normalize_obs(state, flat.obs)
-        obs_tp1 = normalize_obs(state, flat.next_obs)
-        r_t = flat.reward * config.reward_scale
-        critic_params, critic_opt_state, critic_loss = critic_update(
-            state.critic_params, state.critic_opt_state, obs_t, r_t, flat.terminated, obs_tp1, k_critic
+        raw_obs = traj.obs.reshape((-1, traj.obs.shape[-1]))
+        # Normalised with the statistics of earlier batches (this one is merged in below).
+        traj = traj._replace(
+            obs=normalize_obs(state, traj.obs),
+            next_obs=normalize_obs(state, traj.next_obs),
+            reward=traj.reward * config.reward_scale,
         )
+        critic_params, critic_opt_state, critic_loss = critic_update(
+            state.critic_params,
+            state.critic_opt_state,
+            traj.obs,
+            traj.reward,
+            traj.terminated,
+            traj.next_obs,
+            k_critic,
+        )
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
+        obs_t, obs_tp1, r_t = flat.obs, flat.next_obs, flat.reward
         est = critics.estimates(critic, critic_params, obs_t, r_t, flat.terminated, obs_tp1, gamma)
         if config.occupancy_weight:
             occupancy = jnp.power(gamma, flat.time_index.astype(jnp.float32))
@@ -341,7 +360,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
         actor_lr = lr_schedule(state.iteration)
         policy_params, info = methods.actor_step(actor_config, log_prob, state.policy_params, batch, actor_lr)
         entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(state.policy_params, obs_t))
-        obs_stats = update_stats(state.obs_stats, flat.obs) if config.normalize_obs else state.obs_stats
+        obs_stats = update_stats(state.obs_stats, raw_obs) if config.normalize_obs else state.obs_stats
 
         completed = ep.count > 0
         mean_return = jnp.where(completed, ep.return_sum / jnp.maximum(ep.count, 1), state.mean_return)
@@ -394,28 +413,30 @@ def make_train(config: TrainConfig, env) -> Trainer:
         The keys depend only on the seed and the iteration.
         """
         key = jax.random.fold_in(state.eval_key, state.iteration)
-        k_reset, k_run = jax.random.split(key)
-        n = 2 * num_episodes
+        k_reset, k_noise, k_env = jax.random.split(key, 3)
+        n, steps = 2 * num_episodes, env.max_episode_steps
         greedy = jnp.arange(n) >= num_episodes
         env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+        # Drawn in bulk for the longest episode, as in the rollout.
+        noise = policy.noise(k_noise, (steps, n))
+        env_keys = jax.random.split(k_env, (steps, n))
 
         def cond(carry):
-            t, _, _, _, alive, _ = carry
-            return (t < env.max_episode_steps) & jnp.any(alive)
+            t, _, _, _, alive = carry
+            return (t < steps) & jnp.any(alive)
 
         def body(carry):
-            t, env_state, obs, total, alive, key = carry
-            key, k_act, k_env = jax.random.split(key, 3)
-            sampled = act(state, obs, k_act)
+            t, env_state, obs, total, alive = carry
+            sampled = act_from_noise(state, obs, noise[t])
             modes = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, normalize_obs(state, obs))
             action = jnp.where(greedy.reshape((n,) + (1,) * (modes.ndim - 1)), modes, sampled)
             # No resets: an ended episode is masked out until every one has ended.
-            out = jax.vmap(env.transition)(jax.random.split(k_env, n), env_state, action)
+            out = jax.vmap(env.transition)(env_keys[t], env_state, action)
             total = total + jnp.where(alive, out.reward, 0.0)
             alive = alive & ~(out.terminated | out.truncated)
-            return t + 1, out.state, out.obs, total, alive, key
+            return t + 1, out.state, out.obs, total, alive
 
-        init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool), k_run)
+        init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool))
         total = jax.lax.while_loop(cond, body, init)[3]
         return EvalMetrics(
             stochastic_return=jnp.mean(total[:num_episodes]), greedy_return=jnp.mean(total[num_episodes:])

@@ -154,6 +154,7 @@ BAD_ARGS = [
     (["--gamma", "1.5"], "gamma must lie in"),
     (["--actor-lr", "-1"], "actor_lr must be a positive"),
     (["--max-iters", "0"], "max_iters must be a positive integer"),
+    (["--critic-minibatches", "3"], "must divide rollout_steps"),
 ]
 
 
