@@ -19,7 +19,7 @@ from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
 from sottac_jax.envs.host import TRAIN_STREAM, HostDriver, HostVectorEnv, env_seeds
-from sottac_jax.run import seed_keys
+from sottac_jax.run import seed_keys, seed_lanes
 
 SHORT_LIMIT = 80  # LunarLander episodes end by crashes and by this limit under a near-uniform policy
 
@@ -189,29 +189,18 @@ def test_same_seed_same_numbers(driver):
     assert np.isfinite(ev1.stochastic_return).all() and ev1.greedy_return.shape == (2,)
 
 
-def test_seed_alone_equals_seed_together(driver, short_lander):
-    """Rollouts (envs and action keys) are exactly per seed. The jitted update's lanes
-    are not bit-identical across different numbers of seeds (XLA reduces in another
-    order: ~1 ulp in θ after an actor step), so later numbers agree to float precision."""
-    alone = HostDriver(dataclasses.replace(driver.config, seeds=(100,)), short_lander, num_workers=0)
-    try:
-        both_state = driver.init(seed_keys(driver.config.seeds))
-        one_state = alone.init(seed_keys((100,)))
-        _, both, ep_both = driver.rollout(both_state)
-        _, one, ep_one = alone.rollout(one_state)
-        for name, a, b in zip(both._fields, both, one):
-            np.testing.assert_array_equal(a[1:], b, err_msg=name)
-        for a, b in zip(ep_both, ep_one):
-            np.testing.assert_array_equal(a[1:], b)
-        (m_both,), ev_both = run_driver(driver)
-        (m_one,), ev_one = run_driver(alone)
-    finally:
-        alone.close()
-    np.testing.assert_array_equal(m_both.episodes[1:], m_one.episodes)
+def test_seed_alone_equals_seed_together(driver):
+    """Seed 100 run alone, as ``run_experiment`` runs a lone seed (beside a copy of
+    itself: ``seed_lanes``), gives bit for bit what it gives beside seed 42."""
+    (m_both,), ev_both = run_driver(driver)
+    state = driver.init(seed_keys(seed_lanes([100])))
+    state, m_one = driver.chunk(state)
+    ev_one = driver.evaluate(state, driver.config.eval_episodes)
     for name, a, b in zip(m_both._fields, m_both, m_one):
-        np.testing.assert_allclose(a[1:], b, rtol=1e-4, atol=1e-6, err_msg=name)
-    np.testing.assert_allclose(ev_both.stochastic_return[1:], ev_one.stochastic_return, rtol=1e-4)
-    np.testing.assert_allclose(ev_both.greedy_return[1:], ev_one.greedy_return, rtol=1e-4)
+        np.testing.assert_array_equal(a[1], b[0], err_msg=name)
+        np.testing.assert_array_equal(b[0], b[1], err_msg=name)
+    np.testing.assert_array_equal(ev_both.stochastic_return[1], ev_one.stochastic_return[0])
+    np.testing.assert_array_equal(ev_both.greedy_return[1], ev_one.greedy_return[0])
 
 
 def test_copied_lanes_share_envs(driver):
