@@ -16,14 +16,21 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # rewards scaled by 0.1, λ = −0.03 is the λ = −0.3 of unscaled rewards
     # (0.1·H2 + λI = 0.1·(H2 + 10λI)).
     ("cartpole", "acgn2"): dict(actor_lr=6.0, damping=-0.03, actor_schedule="linear"),
-    # NPG, ACGN1 and vanilla do better without γ^t; vanilla and ACGN1 also with
-    # a slower critic (at 1e-2 two or three of five seeds fell back to ~200).
+    # NPG, ACGN1 and vanilla do better without γ^t. Vanilla and ACGN1 also do
+    # better with a slower critic (at 1e-2, two or three of five seeds fell back
+    # to ~200) that takes 32 steps per batch rather than 16: the five-seed 475
+    # moved from 348 k to 244 k (ACGN1) and from 309 k to 223 k (vanilla).
     ("cartpole", "acgn1"): dict(
-        actor_lr=4.5, damping=-0.3, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3
+        actor_lr=4.5,
+        damping=-0.3,
+        actor_schedule="linear",
+        occupancy_weight=False,
+        critic_lr=3e-3,
+        critic_minibatches=32,
     ),
     ("cartpole", "npg"): dict(actor_lr=1.0, damping=0.01, actor_schedule="linear", occupancy_weight=False),
     ("cartpole", "vanilla"): dict(
-        actor_lr=15.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3
+        actor_lr=15.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3, critic_minibatches=32
     ),
     # LunarLander (measured: 1M steps, seeds 42 and 100, then the paper's five;
     # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
