@@ -36,10 +36,16 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
     # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
     # batch minimum (the rewards are not: shifting them pays for staying alive).
-    ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
+    # Re-measured after the action-noise stream changed (2f49de4), five seeds, 1M steps:
+    # ACGN2 lr 20: 37.7 ± 37.7; lr 40: 48.2 ± 107.2 (seeds 100 and 2026 ~180,
+    # 777/1234 collapse mid-run to ~−40). 2 seeds (42, 100): lr 40 104.6, 60 59.2,
+    # 80 −13.9 (seed 100 collapsed); λ −3 lr 10 48.3; N 64 with lr 40 (five seeds)
+    # −0.6. Differences are within seed/rounding noise.
+    ("lunarlander", "acgn2"): dict(actor_lr=40.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
-    ("lunarlander", "vanilla"): dict(actor_lr=1.0),
+    # Vanilla five seeds (new stream): lr 1 62.5 ± 58.8; lr 2 136.4 ± 91.7 (best measured).
+    ("lunarlander", "vanilla"): dict(actor_lr=2.0),
 }
 
 # Applied to every method of an env, under the per-method overrides.
