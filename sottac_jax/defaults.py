@@ -46,6 +46,14 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     # Vanilla five seeds (new stream): lr 1 62.5 ± 58.8; lr 2 136.4 ± 91.7 (best measured).
     ("lunarlander", "vanilla"): dict(actor_lr=2.0),
+    # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
+    # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
+    # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
+    # A1 + A2's curvature along the step neared |λ|.
+    ("reacher", "acgn2"): dict(actor_lr=3.0, damping=-1.0),
+    ("reacher", "acgn1"): dict(actor_lr=10.0, damping=-30.0, actor_schedule="linear"),
+    ("reacher", "npg"): dict(actor_lr=5.0, damping=0.1),
+    ("reacher", "vanilla"): dict(actor_lr=0.3),
 }
 
 # Applied to every method of an env, under the per-method overrides.
@@ -74,10 +82,14 @@ ENV_DEFAULTS: dict[str, dict] = {
         actor_schedule="linear",
         eval_every=4,
     ),
+    # γ = 0.95 and no γ^t: a 50-step episode, whose reward is the distance now.
+    # 998,400 steps is the largest whole number of chunks (8 × 3,200) within 1 M.
     "reacher": dict(
-        total_steps=1_000_000,
+        total_steps=998_400,
         num_envs=64,
         rollout_steps=50,
+        gamma=0.95,
+        occupancy_weight=False,
         normalize_obs=True,
         eval_every=4,
     ),
