@@ -5,6 +5,10 @@ The curvature operators (``sottac_jax.curvature``), solvers
 (``sottac_jax.methods``) are pure functions over parameter pytrees.
 """
 
+# First, before any JAX computation: sets the XLA:CPU flag that keeps a seed's
+# vmap lane independent of the number of seeds (see ``sottac_jax.xla_cpu``).
+from sottac_jax import xla_cpu  # noqa: I001  isort: skip
+
 from sottac_jax import critics, curvature, methods, policies, solvers
 from sottac_jax.critics import ValueCritic
 from sottac_jax.methods import METHODS, ActorBatch, ActorConfig, ActorInfo, actor_step
@@ -29,4 +33,5 @@ __all__ = [
     "methods",
     "policies",
     "solvers",
+    "xla_cpu",
 ]

@@ -54,6 +54,16 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("reacher", "acgn1"): dict(actor_lr=10.0, damping=-30.0, actor_schedule="linear"),
     ("reacher", "npg"): dict(actor_lr=5.0, damping=0.1),
     ("reacher", "vanilla"): dict(actor_lr=0.3),
+    # Humanoid (measured: two-seed probes at 311,296 steps, then the paper's
+    # five; README). Humanoid's Q̂ is in the hundreds, so H2 and g are ~50x
+    # Reacher's: at λ = −1 ACGN2's first step was rejected, and its fallback
+    # α g/|λ| (norm 19) halved the policy's entropy and the return with it
+    # (131 at 311 k). At λ = −300 the fallback is small and the solve is
+    # Newton-like once |H2| ≫ 300. ACGN1 likewise needs |λ| = 300.
+    ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-300.0),
+    ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
+    ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
+    ("humanoid", "vanilla"): dict(actor_lr=0.01),
 }
 
 # Applied to every method of an env, under the per-method overrides.
@@ -89,6 +99,18 @@ ENV_DEFAULTS: dict[str, dict] = {
         num_envs=64,
         rollout_steps=50,
         gamma=0.95,
+        occupancy_weight=False,
+        normalize_obs=True,
+        eval_every=4,
+    ),
+    # 311,296 steps (19 chunks of 8 × 2,048) is within the issue's 1 M budget
+    # and already past twice the random return for every method; no γ^t, as
+    # for the other long-episode envs (late states of a 1000-step episode
+    # would get weight γ^t ≈ 0).
+    "humanoid": dict(
+        total_steps=311_296,
+        num_envs=32,
+        rollout_steps=64,
         occupancy_weight=False,
         normalize_obs=True,
         eval_every=4,

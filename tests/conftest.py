@@ -8,6 +8,8 @@ for pytest: a test that takes it runs once under ``jax.jit`` and once eagerly.
 
 from __future__ import annotations
 
+import sottac_jax  # noqa: F401  first: sets the XLA:CPU flag before any computation (sottac_jax.xla_cpu)
+
 import jax
 import jax.flatten_util
 import jax.numpy as jnp

@@ -1,9 +1,9 @@
 """The brax/MJX adapter: shapes, reset/step types, termination vs truncation,
-the automatic reset, determinism, and a short reacher training run.
+the automatic reset, determinism, and short reacher and humanoid training runs.
 
 Compiling an MJX rollout takes tens of seconds on a CPU, so the fast tests
 share one compiled reacher rollout (a module fixture); humanoid termination
-and the learning run are ``slow``.
+and the learning runs are ``slow``.
 """
 
 from __future__ import annotations
@@ -217,3 +217,21 @@ def test_reacher_learns(tmp_path):
     final = summary["mean_final_return"]
     assert math.isfinite(final)
     assert final > first + 10.0, (first, final)
+
+
+@pytest.mark.slow
+def test_humanoid_learns(tmp_path):
+    """ACGN2 with the humanoid defaults doubles the random return (≈ 106) within
+    131,072 steps on one seed (the README's five-seed runs pass it by ≈ 90 k)."""
+    import csv
+
+    from sottac_jax.defaults import default_config
+    from sottac_jax.run import run_experiment
+
+    config = default_config("humanoid", "acgn2", seeds=(42,), total_steps=131_072)
+    summary = run_experiment(config, tmp_path / "run", progress=False)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        first = float(next(csv.DictReader(f))["mean_return"])
+    final = summary["mean_final_return"]
+    assert math.isfinite(final)
+    assert final > 2 * 106.0 and final > first + 50.0, (first, final)
