@@ -19,7 +19,8 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # NPG, ACGN1 and vanilla do better without γ^t. Vanilla and ACGN1 also do
     # better with a slower critic (at 1e-2, two or three of five seeds fell back
     # to ~200) that takes 32 steps per batch rather than 16: the five-seed 475
-    # moved from 348 k to 244 k (ACGN1) and from 309 k to 223 k (vanilla).
+    # moved from 348 k to 244 k (ACGN1; 254 k with sottac_jax.xla_cpu's flag)
+    # and from 309 k to 223 k (vanilla).
     ("cartpole", "acgn1"): dict(
         actor_lr=4.5,
         damping=-0.3,
