@@ -41,8 +41,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # ACGN2 lr 20: 37.7 ± 37.7; lr 40: 48.2 ± 107.2 (seeds 100 and 2026 ~180,
     # 777/1234 collapse mid-run to ~−40). 2 seeds (42, 100): lr 40 104.6, 60 59.2,
     # 80 −13.9 (seed 100 collapsed); λ −3 lr 10 48.3; N 64 with lr 40 (five seeds)
-    # −0.6. Differences are within seed/rounding noise.
-    ("lunarlander", "acgn2"): dict(actor_lr=40.0, damping=-10.0),
+    # −0.6. Differences are within seed/rounding noise. With sottac_jax.xla_cpu's
+    # flag (the rounding changed), ten seeds (the paper's five and 1–5): lr 20
+    # 65.6 ± 72.4, lr 40 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9 (README).
+    ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     # Vanilla five seeds (new stream): lr 1 62.5 ± 58.8; lr 2 136.4 ± 91.7 (best measured).
