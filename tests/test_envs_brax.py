@@ -222,7 +222,7 @@ def test_reacher_learns(tmp_path):
 @pytest.mark.slow
 def test_humanoid_learns(tmp_path):
     """ACGN2 with the humanoid defaults doubles the random return (≈ 106) within
-    131,072 steps on one seed (the README's five-seed runs pass it by ≈ 90 k)."""
+    131,072 steps on one seed (the README's five-seed mean passes it at ≈ 70 k)."""
     import csv
 
     from sottac_jax.defaults import default_config

@@ -26,7 +26,7 @@ from sottac_jax.train import EpisodeStats, Transition, make_train
 SEEDS = (42, 100, 2026, 777, 1234)
 
 
-def _lanes_of(fn, seeds, data=None):
+def _lanes_of(fn, seeds, data):
     """``fn(key, data)`` vmapped over ``seeds``, as one numpy pytree per seed.
     ``data(key)`` makes ``fn``'s input in a jit of its own."""
     keys = seed_keys(seeds)
