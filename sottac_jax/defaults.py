@@ -43,7 +43,8 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # 80 −13.9 (seed 100 collapsed); λ −3 lr 10 48.3; N 64 with lr 40 (five seeds)
     # −0.6. Differences are within seed/rounding noise. With sottac_jax.xla_cpu's
     # flag (the rounding changed), ten seeds (the paper's five and 1–5): lr 20
-    # 65.6 ± 72.4, lr 40 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9 (README).
+    # 65.6 ± 72.4, lr 40 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9, lr 1 −13.1 ± 88.9.
+    # Twenty seeds (and 6–15): lr 20 76.1 ± 97.0, vanilla lr 2 33.6 ± 83.1 (README).
     ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
