@@ -33,22 +33,19 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("cartpole", "vanilla"): dict(
         actor_lr=15.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3, critic_minibatches=32
     ),
-    # LunarLander (measured: 1M steps, seeds 42 and 100, then the paper's five;
-    # the env's shared settings are in ENV_DEFAULTS). ACGN2's H2 step is about
-    # half Newton, half gradient at |λ| = 10; its Q weights are shifted to the
-    # batch minimum (the rewards are not: shifting them pays for staying alive).
-    # Re-measured after the action-noise stream changed (2f49de4), five seeds, 1M steps:
-    # ACGN2 lr 20: 37.7 ± 37.7; lr 40: 48.2 ± 107.2 (seeds 100 and 2026 ~180,
-    # 777/1234 collapse mid-run to ~−40). 2 seeds (42, 100): lr 40 104.6, 60 59.2,
-    # 80 −13.9 (seed 100 collapsed); λ −3 lr 10 48.3; N 64 with lr 40 (five seeds)
-    # −0.6. Differences are within seed/rounding noise. With sottac_jax.xla_cpu's
-    # flag (the rounding changed), ten seeds (the paper's five and 1–5): lr 20
-    # 65.6 ± 72.4, lr 40 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9, lr 1 −13.1 ± 88.9.
-    # Twenty seeds (and 6–15): lr 20 76.1 ± 97.0, vanilla lr 2 33.6 ± 83.1 (README).
+    # LunarLander (measured at 1M steps; README; the env's shared settings are
+    # in ENV_DEFAULTS). ACGN2's H2 step is about half Newton, half gradient at
+    # |λ| = 10; its Q weights are shifted to the batch minimum (the rewards are
+    # not: shifting them pays for staying alive). A five-seed mean moves by ~100
+    # with the last bits of rounding, so ACGN2's and vanilla's steps were chosen
+    # on ten seeds (the paper's five and 1–5): ACGN2 lr 20 65.6 ± 72.4, lr 40
+    # 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9, lr 1 −13.1 ± 88.9. Over 36 seeds
+    # (and 6–31) ACGN2 56.9 ± 96.8, vanilla 40.9 ± 98.5: Welch t 0.7, no clear
+    # gap. Smaller |λ| did worse on seeds 32–47: λ −3 lr 12 −3.1 ± 70.0,
+    # λ −1 lr 12 −6.5 ± 81.9.
     ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
-    # Vanilla five seeds (new stream): lr 1 62.5 ± 58.8; lr 2 136.4 ± 91.7 (best measured).
     ("lunarlander", "vanilla"): dict(actor_lr=2.0),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
