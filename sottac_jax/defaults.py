@@ -42,7 +42,8 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # 9.4 ± 108.2; vanilla lr 2 33.2 ± 77.9, lr 1 −13.1 ± 88.9. Over 36 seeds
     # (and 6–31) ACGN2 56.9 ± 96.8, vanilla 40.9 ± 98.5: Welch t 0.7, no clear
     # gap. Smaller |λ| did worse on seeds 32–47: λ −3 lr 12 −3.1 ± 70.0,
-    # λ −1 lr 12 −6.5 ± 81.9.
+    # λ −1 lr 12 −6.5 ± 81.9. NPG (chosen on five seeds) over the same 36:
+    # 61.9 ± 83.8, not clearly above either.
     ("lunarlander", "acgn2"): dict(actor_lr=20.0, damping=-10.0),
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
