@@ -156,6 +156,7 @@ class Trainer(NamedTuple):
     init: Callable[[chex.PRNGKey], TrainState]
     init_learner: Callable[[chex.PRNGKey], TrainState]
     train_chunk: Callable[[TrainState], tuple[TrainState, IterationMetrics]]
+    rollout: Callable[[TrainState, chex.PRNGKey], tuple[EnvCarry, Transition, EpisodeStats]]
     update: Callable[[TrainState, Transition, EpisodeStats], tuple[TrainState, IterationMetrics]]
     act: Callable[[TrainState, chex.Array, chex.PRNGKey], chex.Array]
     evaluate: Callable[[TrainState, int], EvalMetrics]
@@ -450,6 +451,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
         init=init,
         init_learner=init_learner,
         train_chunk=train_chunk,
+        rollout=rollout,
         update=update,
         act=act,
         evaluate=evaluate,
