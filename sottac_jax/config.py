@@ -12,6 +12,7 @@ import math
 from typing import Any
 
 from sottac_jax.methods import METHODS, ActorConfig
+from sottac_jax.policies import validate_std
 
 SCHEDULES = ("constant", "linear")
 PAPER_SEEDS = (42, 100, 2026, 777, 1234)
@@ -141,10 +142,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive finite number, got {value}")
         if self.actor_schedule not in SCHEDULES:
             raise ValueError(f"unknown actor_schedule {self.actor_schedule!r}; valid: {', '.join(SCHEDULES)}")
-        if not 0.0 < self.std_min < self.std_max:
-            raise ValueError(f"need 0 < std_min < std_max, got std_min={self.std_min}, std_max={self.std_max}")
-        if not self.std_min <= self.init_std <= self.std_max:
-            raise ValueError(f"init_std must lie in [std_min, std_max], got {self.init_std}")
+        validate_std(self.std_min, self.std_max, self.init_std)
         if any(w < 1 for w in self.critic_hidden + self.policy_hidden):
             raise ValueError("hidden widths must be positive integers")
         return self

@@ -149,8 +149,15 @@ def actor_step(
     batch: ActorBatch,
     step_size: chex.Numeric,
 ) -> tuple[Params, ActorInfo]:
-    """``θ ← θ + α Δ`` with the method's ``Δ``; ``step_size`` α may be traced."""
-    config.validate()
+    """``θ ← θ + α Δ`` with the method's ``Δ``.
+
+    ``step_size`` α and the config's ``damping``, ``cg_tol`` and
+    ``inner_step_size`` may be traced (one value per lane of a sweep); a
+    config of concrete numbers is validated here, a traced one where its
+    values were chosen (``sottac_jax.config``).
+    """
+    if isinstance(config.damping, (int, float)):
+        config.validate()
     g = curvature.policy_gradient(
         log_prob, params, batch.obs, batch.actions, batch.occupancy * batch.advantages
     )

@@ -98,6 +98,19 @@ class _GaussianTorso(nn.Module):
         return mean, log_std
 
 
+def validate_std(std_min, std_max, init_std) -> None:
+    """``0 < std_min < std_max`` and ``init_std ∈ [std_min, std_max]``, or ``ValueError``."""
+    if not 0.0 < std_min < std_max:
+        raise ValueError(f"need 0 < std_min < std_max, got std_min={std_min}, std_max={std_max}")
+    if not std_min <= init_std <= std_max:
+        raise ValueError(f"init_std must lie in [std_min, std_max] = [{std_min}, {std_max}], got {init_std}")
+
+
+def _log(x):
+    """``log`` of a Python number in double precision, of a traced one in its own."""
+    return math.log(x) if isinstance(x, (int, float)) else jnp.log(x)
+
+
 @dataclasses.dataclass(frozen=True)
 class GaussianMLP:
     """Diagonal Gaussian ``N(μ_θ(s), σ_θ(s)²)`` with an MLP torso (paper §4.2).
@@ -120,20 +133,21 @@ class GaussianMLP:
     discrete = False
 
     def __post_init__(self):
-        if not 0.0 < self.std_min < self.std_max:
-            raise ValueError(f"need 0 < std_min < std_max, got {self.std_min}, {self.std_max}")
-        if not self.std_min <= self.init_std <= self.std_max:
-            raise ValueError(
-                f"init_std must lie in [std_min, std_max] = [{self.std_min}, {self.std_max}], "
-                f"got {self.init_std}"
-            )
+        if all(isinstance(x, (int, float)) for x in (self.std_min, self.std_max, self.init_std)):
+            validate_std(self.std_min, self.std_max, self.init_std)
 
     @property
     def _net(self) -> _GaussianTorso:
-        return _GaussianTorso(tuple(self.hidden), self.action_dim, math.log(self.init_std))
+        return _GaussianTorso(tuple(self.hidden), self.action_dim, 0.0)
 
     def init(self, key: chex.PRNGKey) -> Params:
-        return self._net.init(key, jnp.zeros((self.obs_dim,), jnp.float32))
+        params = self._net.init(key, jnp.zeros((self.obs_dim,), jnp.float32))
+        # The log-std head's bias is set here rather than by its initializer, so
+        # that init_std may be traced (a swept hyperparameter).
+        name = f"Dense_{len(tuple(self.hidden)) + 1}"
+        layer = params["params"][name]
+        bias = jnp.full_like(layer["bias"], _log(self.init_std))
+        return {**params, "params": {**params["params"], name: {**layer, "bias": bias}}}
 
     def mean_std(self, params: Params, obs: chex.Array) -> tuple[chex.Array, chex.Array]:
         """``obs [obs_dim] -> (mean [action_dim], std [action_dim])``."""
@@ -142,7 +156,7 @@ class GaussianMLP:
         low = jnp.asarray(self.action_low, raw_mean.dtype)
         high = jnp.asarray(self.action_high, raw_mean.dtype)
         mean = low + 0.5 * (jnp.tanh(raw_mean) + 1.0) * (high - low)
-        log_std = jnp.clip(log_std, math.log(self.std_min), math.log(self.std_max))
+        log_std = jnp.clip(log_std, _log(self.std_min), _log(self.std_max))
         return mean, jnp.exp(log_std)
 
     def log_prob(self, params: Params, obs: chex.Array, action: chex.Array) -> chex.Array:

@@ -63,7 +63,7 @@ def conjugate_gradient(
     """
     if max_iters < 1:
         raise ValueError(f"max_iters must be a positive integer, got {max_iters}")
-    if tol < 0:
+    if isinstance(tol, (int, float)) and tol < 0:  # a traced tol is checked by its config
         raise ValueError(f"tol must be >= 0, got {tol}")
     rr0 = optax.tree.vdot(b, b).real
     threshold = (tol**2) * rr0

@@ -18,8 +18,9 @@ import pytest
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
-from sottac_jax.envs.host import TRAIN_STREAM, HostDriver, HostVectorEnv, env_seeds
-from sottac_jax.run import seed_keys, seed_lanes
+from sottac_jax.drivers import HostDriver, config_lanes
+from sottac_jax.envs.host_vector import TRAIN_STREAM, HostVectorEnv, env_seeds
+from sottac_jax.run import seed_lanes
 
 SHORT_LIMIT = 80  # LunarLander episodes end by crashes and by this limit under a near-uniform policy
 
@@ -133,7 +134,7 @@ def replay_reference(env_id, limit, seed, actions):
 
 def test_rollout_matches_reference_env_across_episode_ends(driver):
     cfg = driver.config
-    keys = seed_keys(cfg.seeds)
+    keys = config_lanes(cfg)
     state = driver.init(keys)
     state, traj, ep = driver.rollout(state)
     traj = jax.tree.map(np.asarray, traj)
@@ -142,7 +143,7 @@ def test_rollout_matches_reference_env_across_episode_ends(driver):
     assert traj.action.shape == traj.reward.shape == traj.time_index.shape == (s, t, n)
     assert not (traj.terminated & traj.truncated).any()
     assert traj.terminated.any() and traj.truncated.any(), "the rollout should see both kinds of episode end"
-    for si, key in enumerate(np.asarray(keys)):
+    for si, key in enumerate(np.asarray(keys.keys)):
         seeds = env_seeds(key, n, TRAIN_STREAM)
         returns, lengths, count = 0.0, 0.0, 0
         for i in range(n):
@@ -168,7 +169,7 @@ def test_rollout_matches_reference_env_across_episode_ends(driver):
 
 
 def run_driver(d, chunks=1):
-    state = d.init(seed_keys(d.config.seeds))
+    state = d.init(config_lanes(d.config))
     out = []
     for _ in range(chunks):
         state, metrics = d.chunk(state)
@@ -193,7 +194,7 @@ def test_seed_alone_equals_seed_together(driver):
     """Seed 100 run alone, as ``run_experiment`` runs a lone seed (beside a copy of
     itself: ``seed_lanes``), gives bit for bit what it gives beside seed 42."""
     (m_both,), ev_both = run_driver(driver)
-    state = driver.init(seed_keys(seed_lanes([100])))
+    state = driver.init(config_lanes(driver.config, seed_lanes([100])))
     state, m_one = driver.chunk(state)
     ev_one = driver.evaluate(state, driver.config.eval_episodes)
     for name, a, b in zip(m_both._fields, m_both, m_one):
@@ -205,9 +206,9 @@ def test_seed_alone_equals_seed_together(driver):
 
 def test_copied_lanes_share_envs(driver):
     """``run`` runs a lone seed beside a copy of itself: the copy steps no envs of its own."""
-    _, mixed, _ = driver.rollout(driver.init(seed_keys((42, 100))))
-    state = driver.init(seed_keys((42, 42)))
-    assert driver.vector_env.num_envs == driver.config.num_envs
+    _, mixed, _ = driver.rollout(driver.init(config_lanes(driver.config, (42, 100))))
+    state = driver.init(config_lanes(driver.config, (42, 42)))
+    assert driver.collector.vector_env.num_envs == driver.config.num_envs
     _, traj, ep = driver.rollout(state)
     for name, x, y in zip(traj._fields, traj, mixed):
         np.testing.assert_array_equal(x[0], x[1], err_msg=name)
@@ -225,7 +226,7 @@ def test_continuous_actions_pendulum():
         critic_hidden=(8,), policy_hidden=(8,), critic_epochs=1, eval_episodes=1,
     )
     d = HostDriver(cfg, env, num_workers=0)
-    state = d.init(seed_keys(cfg.seeds))
+    state = d.init(config_lanes(cfg))
     state, traj, ep = d.rollout(state)
     assert traj.action.shape == (1, 210, 2, 1) and traj.action.dtype == np.float32
     assert not traj.terminated.any()
@@ -237,7 +238,7 @@ def test_continuous_actions_pendulum():
     assert traj.time_index[0, t + 1, i] == 0
     assert not np.array_equal(traj.next_obs[0, t, i], traj.obs[0, t + 1, i])
     np.testing.assert_array_equal(traj.next_obs[0, t - 1, i], traj.obs[0, t, i])
-    state, metrics = d._update(state, traj, ep)
+    state, metrics = d.update(state, traj, ep)
     assert bool(np.asarray(metrics.finite).all())
     ev = d.evaluate(state, 1)
     assert ev.stochastic_return.shape == (1,) and np.isfinite(ev.greedy_return).all()
@@ -252,7 +253,7 @@ def test_continuous_actions_pendulum():
 def test_lunarlander_learns(method):
     cfg = default_config("lunarlander", method, seeds=(42,), total_steps=200_000)
     d = HostDriver(cfg, envs.make_env("lunarlander"))
-    state = d.init(seed_keys(cfg.seeds))
+    state = d.init(config_lanes(cfg))
     before = float(d.evaluate(state, 16).stochastic_return[0])
     for _ in range(cfg.num_chunks):
         state, metrics = d.chunk(state)
@@ -264,7 +265,7 @@ def test_lunarlander_learns(method):
 
 def test_run_experiment_end_to_end(tmp_path, monkeypatch):
     """The host loop of ``sottac_jax.run`` drives HostDriver and writes its files."""
-    from sottac_jax.envs.host import WORKERS_ENV_VAR
+    from sottac_jax.envs.host_vector import WORKERS_ENV_VAR
     from sottac_jax.run import run_experiment
 
     monkeypatch.setenv(WORKERS_ENV_VAR, "0")  # no worker start-up in a unit test

@@ -107,47 +107,77 @@ def _config(method="vanilla", **kw):
 # -- adapter: the trainer's functions this file exercises ---------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class _Lane:
+    """One lane of the learner and the scan collector on ``env``."""
+
+    spec: object
+    hp: object
+    env: object
+
+
+@dataclasses.dataclass
+class _State:
+    learner: object
+    env: object
+
+    def replace(self, **kw):
+        return dataclasses.replace(self, **kw)
+
+
 def _learner(config, env):
-    from sottac_jax.train import make_train
+    from sottac_jax.learner import HParams, LearnerSpec
 
-    return make_train(config, env)
-
-
-def _init(trainer, seed=0):
-    return trainer.init(jax.random.PRNGKey(seed))
+    return _Lane(LearnerSpec.from_config(config, env), HParams.from_config(config), env)
 
 
-def _rollout(trainer, state, seed=1):
-    """``(traj [T, N, ...], EpisodeStats, EnvCarry after)``."""
-    carry, traj, ep = trainer.rollout(state, jax.random.PRNGKey(seed))
+def _init(lane, seed=0):
+    from sottac_jax import collectors, learner
+
+    key = jax.random.PRNGKey(seed)
+    return _State(learner.init(lane.spec, lane.hp, key),
+                  collectors.scan_reset(lane.spec, lane.env, jax.random.split(key, 5)[2]))
+
+
+def _rollout(lane, state, seed=1):
+    """``(traj [T, N, ...], EpisodeStats, env carry after)``."""
+    from sottac_jax import collectors
+
+    carry, traj, ep = collectors.scan_rollout(lane.spec, lane.hp, lane.env, state.learner, state.env,
+                                              jax.random.PRNGKey(seed))
     return traj, ep, carry
 
 
-def _update(trainer, state, traj, ep):
-    return trainer.update(state, traj, ep)
+def _update(lane, state, traj, ep):
+    from sottac_jax import learner
+
+    new, metrics = learner.update(lane.spec, lane.hp, state.learner, traj, ep)
+    return state.replace(learner=new), metrics
 
 
-def _evaluate(trainer, state, episodes):
-    return trainer.evaluate(state, episodes)
+def _evaluate(lane, state, episodes):
+    from sottac_jax import collectors
+
+    return collectors.scan_evaluate(lane.spec, lane.hp, lane.env, state.learner, episodes)
 
 
 def _policy_params(state):
-    return state.policy_params
+    return state.learner.policy_params
 
 
 def _critic_params(state):
-    return state.critic_params
+    return state.learner.critic_params
 
 
 def _set_obs_stats(state, mean, var, count):
-    from sottac_jax.train import RunningStats
+    from sottac_jax.learner import RunningStats
 
     stats = RunningStats(jnp.asarray(mean, jnp.float32), jnp.asarray(var, jnp.float32), jnp.asarray(count, jnp.float32))
-    return state.replace(obs_stats=stats)
+    return state.replace(learner=state.learner.replace(obs_stats=stats))
 
 
 def _obs_stats(state):
-    return state.obs_stats
+    return state.learner.obs_stats
 
 
 # -- the rollout --------------------------------------------------------------------
@@ -187,7 +217,7 @@ def test_rollout_continues_from_the_carried_env_state():
     trainer = _learner(_config(), env)
     state = _init(trainer)
     traj1, _, carry = _rollout(trainer, state, seed=1)
-    state = state.replace(env=carry) if hasattr(state, "env") else state
+    state = state.replace(env=carry)
     traj2, _, _ = _rollout(trainer, state, seed=2)
     last, done = np.asarray(traj1.next_obs)[-1, :, 0], np.asarray(traj1.terminated | traj1.truncated)[-1]
     np.testing.assert_array_equal(np.asarray(traj2.obs)[0, :, 0], np.where(done, 0, last))
@@ -364,13 +394,10 @@ def _table():
 
 
 def _summarize(rows, final_sampled, final_greedy, threshold):
-    from sottac_jax.run import _Log, _summary
-    from sottac_jax.train import EvalMetrics
+    from sottac_jax.run import _Log, _run_summary
 
-    log = _Log(rows=rows)
-    final = EvalMetrics(np.asarray(final_sampled), np.asarray(final_greedy))
-    config = _config(seeds=(42, 7))
-    return _summary(config, [42, 7], log, final, threshold, None, 1.0, 2.0, 1.5, 600)
+    final = {(0, 42): (final_sampled[0], final_greedy[0]), (0, 7): (final_sampled[1], final_greedy[1])}
+    return _run_summary(_config(seeds=(42, 7)), [42, 7], _Log(rows=rows), final, {}, threshold, {})
 
 
 def test_summary_definitions_on_a_hand_made_table():
@@ -392,4 +419,3 @@ def test_summary_definitions_on_a_hand_made_table():
     assert summary["mean_curve_steps_to_threshold"] is None
     summary = _summarize(_table(), [1.0, 2.0], [1.0, 2.0], threshold=240.0)
     assert summary["mean_curve_steps_to_threshold"] == 200
-    assert summary["env_steps_per_s"] == pytest.approx(2 * 600 / 2.0)

@@ -4,7 +4,7 @@ A ``GymnasiumEnv`` is a picklable description of a gymnasium id (what the
 trainer needs to build its policy and critic: ``obs_dim``, ``action_space``,
 ``max_episode_steps``) plus the constructors of the real environments. It is
 not a ``JaxEnv``: the environments step in Python (Box2D for LunarLander),
-batched by ``sottac_jax.envs.host.HostDriver``, and only the update is jitted.
+batched by ``sottac_jax.collectors.HostCollector``, and only the update is jitted.
 
 gymnasium 1.x facts this relies on (checked against 1.3.0):
 
@@ -129,24 +129,30 @@ class GymnasiumEnv:
             make_kwargs=tuple(sorted(make_kwargs.items())),
         )
 
+    def recipe(self):
+        """This env as plain data (``sottac_jax.envs.host_vector.EnvRecipe``), for the host vector env."""
+        from sottac_jax.envs.host_vector import EnvRecipe
+
+        space = self.action_space
+        return EnvRecipe(
+            env_id=self.env_id,
+            make_kwargs=self.make_kwargs,
+            obs_dim=self.obs_dim,
+            discrete=space.discrete,
+            action_dim=space.action_dim,
+            action_start=self.action_start,
+            low=space.low,
+            high=space.high,
+        )
+
     def make_single(self):
-        """One ``gymnasium.Env`` (with its ``TimeLimit``)."""
-        # The spaces were checked when this description was made.
-        return _gym().make(self.env_id, disable_env_checker=True, **dict(self.make_kwargs))
+        """One ``gymnasium.Env`` (with its ``TimeLimit``); the spaces were checked by ``make``."""
+        return self.recipe().make_single()
 
     def make_vector(self, num_envs: int):
         """``num_envs`` copies in a ``SyncVectorEnv`` that resets in the same step (``info["final_obs"]``)."""
-        gym = _gym()
-        return gym.vector.SyncVectorEnv(
-            [self.make_single for _ in range(num_envs)],
-            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-            copy=False,
-        )
+        return self.recipe().make_vector(num_envs)
 
     def to_env_actions(self, actions: np.ndarray) -> np.ndarray:
         """Policy actions ``[n, ...]`` as the env takes them (offset or clipped)."""
-        space = self.action_space
-        if space.discrete:
-            return np.asarray(actions, np.int64) + self.action_start
-        return np.clip(np.asarray(actions, np.float32), np.asarray(space.low, np.float32),
-                       np.asarray(space.high, np.float32))
+        return self.recipe().to_env_actions(actions)

@@ -1,0 +1,334 @@
+"""Collectors: step environments with a learner's policy, produce its batches and evaluations.
+
+Two collectors, one contract: a rollout gives ``Transition [T, N, ...]`` and
+``EpisodeStats`` (the episodes that ended in it), an evaluation gives
+``EvalMetrics`` over fresh episodes, sampled and greedy. The bookkeeping is
+``sottac_jax.episodes``'s, the actions are ``learner.act`` /
+``learner.eval_actions`` (observation normalisation included); a collector
+only steps environments.
+
+- The scan collector (``scan_reset``, ``scan_rollout``, ``scan_evaluate``):
+  pure, unbatched (one lane) functions for a ``JaxEnv`` (gymnax, brax/MJX),
+  stepped inside ``lax.scan``.
+- ``HostCollector``: gymnasium envs of every lane stepped on the host
+  (``sottac_jax.envs.host_vector``), one jitted, lane-vmapped ``act`` per step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sottac_jax import learner
+from sottac_jax.envs.base import auto_reset
+from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, HostVectorEnv, default_num_workers, env_seeds
+from sottac_jax.episodes import EpisodeCarry, EpisodeStats, EvalMetrics, Transition, count_eval_step, count_step, \
+    eval_result
+from sottac_jax.learner import HParams, LearnerSpec, PolicyView
+
+
+class EnvCarry(NamedTuple):
+    """The scan collector's per-env state between steps; ``[N, ...]`` leaves."""
+
+    state: Any
+    obs: chex.Array
+    episodes: EpisodeCarry
+
+
+def _zero_stats(xp=jnp, shape=()) -> EpisodeStats:
+    return EpisodeStats(xp.zeros(shape, xp.float32), xp.zeros(shape, xp.float32), xp.zeros(shape, xp.int32))
+
+
+# -- the scan collector (JaxEnv) -------------------------------------------------------
+
+
+def scan_reset(spec: LearnerSpec, env, key: chex.PRNGKey) -> EnvCarry:
+    """``num_envs`` freshly reset envs from the lane's collector key."""
+    n = spec.num_envs
+    env_state, obs = jax.vmap(env.reset)(jax.random.split(key, n))
+    return EnvCarry(
+        state=env_state,
+        obs=obs,
+        episodes=EpisodeCarry(jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32)),
+    )
+
+
+def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
+                 key: chex.PRNGKey) -> tuple[EnvCarry, Transition, EpisodeStats]:
+    """``rollout_steps`` steps of ``num_envs`` envs from ``carry`` with ``state``'s policy."""
+    horizon, n = spec.rollout_steps, spec.num_envs
+    policy = spec.policy(hp)
+    # All of the rollout's randomness is drawn here, [T, N, ...] at once: on
+    # XLA:CPU one small draw per step inside the loop cost about as much as
+    # the environments themselves.
+    k_noise, k_env, k_reset = jax.random.split(key, 3)
+    noise = policy.noise(k_noise, (horizon, n))
+    env_keys = jax.random.split(k_env, (horizon, n))
+    fresh = jax.vmap(jax.vmap(env.reset))(jax.random.split(k_reset, (horizon, n))) if env.bulk_reset else None
+
+    def step(loop, xs):
+        carry, ep = loop
+        noise_t, keys_t, fresh_t = xs
+        action = learner.act(spec, hp, state, carry.obs, noise_t)
+        if env.bulk_reset:
+            out = jax.vmap(auto_reset)(jax.vmap(env.transition)(keys_t, carry.state, action), *fresh_t)
+        else:
+            out = jax.vmap(env.step)(keys_t, carry.state, action)
+        episodes, ep = count_step(carry.episodes, ep, out.reward, out.terminated, out.truncated, jnp)
+        transition = Transition(
+            obs=carry.obs,
+            action=action,
+            reward=out.reward,
+            terminated=out.terminated,
+            truncated=out.truncated,
+            next_obs=out.final_obs,
+            time_index=carry.episodes.episode_length,
+        )
+        return (EnvCarry(state=out.state, obs=out.obs, episodes=episodes), ep), transition
+
+    (carry, ep), traj = jax.lax.scan(step, (carry, _zero_stats()), (noise, env_keys, fresh))
+    return carry, traj, ep
+
+
+def scan_evaluate(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> EvalMetrics:
+    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy.
+
+    Both sets run side by side in one loop, each episode to its end or to
+    ``max_episode_steps``; the loop stops when every episode has ended.
+    The keys depend only on the lane's ``eval_key`` and iteration.
+    """
+    policy = spec.policy(hp)
+    key = jax.random.fold_in(state.eval_key, state.iteration)
+    k_reset, k_noise, k_env = jax.random.split(key, 3)
+    n, steps = 2 * num_episodes, env.max_episode_steps
+    env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+    # Drawn in bulk for the longest episode, as in the rollout.
+    noise = policy.noise(k_noise, (steps, n))
+    env_keys = jax.random.split(k_env, (steps, n))
+
+    def cond(loop):
+        t, _, _, _, alive = loop
+        return (t < steps) & jnp.any(alive)
+
+    def body(loop):
+        t, env_state, obs, total, alive = loop
+        action = learner.eval_actions(spec, hp, state, obs, noise[t], num_episodes)
+        # No resets: an ended episode is masked out until every one has ended.
+        out = jax.vmap(env.transition)(env_keys[t], env_state, action)
+        total, alive = count_eval_step(total, alive, out.reward, out.terminated, out.truncated, jnp)
+        return t + 1, out.state, out.obs, total, alive
+
+    init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool))
+    total = jax.lax.while_loop(cond, body, init)[3]
+    return eval_result(total, num_episodes, jnp)
+
+
+# -- the host collector (gymnasium) ----------------------------------------------------
+
+
+@dataclasses.dataclass
+class HostTiming:
+    """Seconds spent in each phase since the collector was built (for benchmarks)."""
+
+    rollout_s: float = 0.0
+    update_s: float = 0.0
+    eval_s: float = 0.0
+    env_steps: int = 0
+
+
+def lane_groups(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(unique, position)`` of lanes with identical ``rows [L, k]``: lane ``l`` is
+    a copy of lane ``unique[position[l]]`` (the first lane with its row)."""
+    rows = np.ascontiguousarray(rows).reshape(rows.shape[0], -1)
+    _, first, position = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # keep lanes in their given order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return first[order], rank[position.reshape(-1)]
+
+
+def lane_identity(keys, hparams: HParams) -> np.ndarray:
+    """``[L, k]`` rows that are equal exactly for lanes that compute the same thing."""
+    keys = np.asarray(keys).reshape(np.shape(keys)[0], -1).view(np.uint32).astype(np.float64)
+    hp = np.stack([np.asarray(x, np.float32).astype(np.float64) for x in hparams], axis=1)
+    return np.concatenate([keys, hp], axis=1)
+
+
+class HostCollector:
+    """Every lane's gymnasium envs, stepped on the host.
+
+    Lanes that compute the same thing (the same key and hyperparameters:
+    the copies that pad a lane axis) share their envs, which step once with
+    the first such lane's actions, so a copy costs no env steps.
+
+    Randomness is per lane and independent of what else runs: env ``i`` of a
+    lane is seeded with ``env_seeds(lane key, …)[i]``, the action keys
+    come from the learner's key as the scan collector splits it.
+    """
+
+    def __init__(self, spec: LearnerSpec, env, lane_jit, num_workers: int | None = None):
+        """``lane_jit(fn, lane_args)`` is the driver's ``LaneMesh.jit``."""
+        self.spec = spec
+        self.env = env
+        self.num_workers = num_workers
+        self.timing = HostTiming()
+        self._vec: HostVectorEnv | None = None
+        self._unique = self._position = None
+        self._obs = None  # [U, N, obs_dim]
+        self._episodes: EpisodeCarry | None = None  # [U, N]
+
+        def act(hp, view, obs, step_key):
+            k_act, _ = jax.random.split(step_key)
+            policy = spec.policy(hp)
+            return learner.act(spec, hp, view, obs, policy.noise(k_act, (obs.shape[0],)))
+
+        def eval_act(hp, view, eval_key, iteration, t, obs, num_episodes: int):
+            """``obs [2E, obs_dim]``: the first ``E`` act by sampling, the rest greedily."""
+            key = jax.random.fold_in(jax.random.fold_in(eval_key, iteration), t)
+            policy = spec.policy(hp)
+            noise = policy.noise(key, (num_episodes,))
+            noise = jnp.concatenate([noise, jnp.zeros_like(noise)])
+            return learner.eval_actions(spec, hp, view, obs, noise, num_episodes)
+
+        self._act = lane_jit(jax.vmap(act), (True, True, True, True))
+        self._eval_act = {}
+        self._eval_act_fn = eval_act
+        self._lane_jit = lane_jit
+
+    def _eval_fn(self, num_episodes: int):
+        if num_episodes not in self._eval_act:
+            fn = jax.vmap(lambda hp, v, k, it, t, o: self._eval_act_fn(hp, v, k, it, t, o, num_episodes),
+                          in_axes=(0, 0, 0, 0, None, 0))
+            self._eval_act[num_episodes] = self._lane_jit(fn, (True, True, True, True, False, True))
+        return self._eval_act[num_episodes]
+
+    def compile(self, hparams, view, step_keys, eval_episodes) -> None:
+        """Compile ``act`` and evaluation's ``act`` for these lane shapes (``ShapeDtypeStruct`` s)."""
+        sds = jax.ShapeDtypeStruct
+        lanes = step_keys.shape[0]
+        key = sds((lanes,) + step_keys.shape[2:], step_keys.dtype)
+        obs = sds((lanes, self.spec.num_envs, self.env.obs_dim), jnp.float32)
+        self._act = self._act.lower(hparams, view, obs, key).compile()
+        for e in eval_episodes:
+            obs_e = sds((lanes, 2 * e, self.env.obs_dim), jnp.float32)
+            it, t = sds((lanes,), jnp.int32), sds((), jnp.int32)
+            self._eval_act[e] = self._eval_fn(e).lower(hparams, view, key, it, t, obs_e).compile()
+
+    def reset(self, identity: np.ndarray, collector_keys: np.ndarray):
+        """Seed and reset every lane's training envs from its raw key (``collector_keys [L, 2]``)."""
+        self._set_lanes(identity)
+        n = self.spec.num_envs
+        seeds = [x for k in np.asarray(collector_keys)[self._unique] for x in env_seeds(k, n, TRAIN_STREAM)]
+        u = len(self._unique)
+        self._obs = self._vec.reset(seeds).reshape(u, n, -1)
+        self._episodes = EpisodeCarry(np.zeros((u, n), np.float64), np.zeros((u, n), np.int32))
+
+    def rollout(self, hparams, view: PolicyView, step_keys) -> tuple[Transition, EpisodeStats]:
+        """``rollout_steps`` steps of every lane's envs; ``Transition [L, T, N, ...]``, ``EpisodeStats [L]``."""
+        if self._obs is None:
+            raise RuntimeError("reset the collector before a rollout")
+        t0 = time.perf_counter()
+        unique, position = self._unique, self._position
+        lanes = len(position)
+        copies = len(unique) != lanes
+        u, n, horizon, obs_dim = len(unique), self.spec.num_envs, self.spec.rollout_steps, self.env.obs_dim
+        step_keys = np.asarray(step_keys)
+        space = self.env.action_space
+        act_shape = () if space.discrete else (space.action_dim,)
+        # Fresh buffers every rollout: the update may still read the last ones.
+        obs_buf = np.empty((u, horizon, n, obs_dim), np.float32)
+        next_buf = np.empty((u, horizon, n, obs_dim), np.float32)
+        act_buf = np.empty((u, horizon, n) + act_shape, np.int32 if space.discrete else np.float32)
+        rew_buf = np.empty((u, horizon, n), np.float32)
+        term_buf = np.empty((u, horizon, n), bool)
+        trunc_buf = np.empty((u, horizon, n), bool)
+        time_buf = np.empty((u, horizon, n), np.int32)
+        ep = EpisodeStats(np.zeros((u,), np.float64), np.zeros((u,), np.float64), np.zeros((u,), np.int32))
+        obs, episodes = self._obs, self._episodes
+        for t in range(horizon):
+            obs_buf[:, t] = obs
+            time_buf[:, t] = episodes.episode_length
+            actions = np.asarray(self._act(hparams, view, obs[position] if copies else obs, step_keys[:, t]))
+            if copies:
+                actions = actions[unique]
+            act_buf[:, t] = actions
+            out = self._vec.step(actions.reshape((u * n,) + act_shape))
+            reward = out.reward.reshape(u, n)
+            terminated = out.terminated.reshape(u, n)
+            truncated = out.truncated.reshape(u, n)
+            rew_buf[:, t], term_buf[:, t], trunc_buf[:, t] = reward, terminated, truncated
+            next_buf[:, t] = out.final_obs.reshape(u, n, obs_dim)
+            episodes, ep = count_step(episodes, ep, reward, terminated, truncated, np)
+            obs = out.obs.reshape(u, n, obs_dim)
+        self._obs, self._episodes = obs, episodes
+        traj = Transition(obs=obs_buf, action=act_buf, reward=rew_buf, terminated=term_buf, truncated=trunc_buf,
+                          next_obs=next_buf, time_index=time_buf)
+        ep = EpisodeStats(ep.return_sum.astype(np.float32), ep.length_sum.astype(np.float32), ep.count)
+        if copies:
+            traj, ep = (jax.tree.map(lambda x: x[position], tree) for tree in (traj, ep))
+        self.timing.rollout_s += time.perf_counter() - t0
+        self.timing.env_steps += u * n * horizon
+        return traj, ep
+
+    def evaluate(self, hparams, view: PolicyView, eval_keys, iterations, identity, num_episodes: int) -> EvalMetrics:
+        """Mean return of ``num_episodes`` fresh episodes per lane, sampled and greedy.
+
+        The eval envs are seeded from the lane's ``eval_key`` and iteration
+        (the same starts for both modes), the sampling keys from
+        ``fold_in(fold_in(eval_key, iteration), t)``; each episode runs to its end.
+        """
+        t0 = time.perf_counter()
+        e = num_episodes
+        eval_keys, iterations = np.asarray(eval_keys), np.asarray(iterations)
+        lanes = eval_keys.shape[0]
+        rows = np.concatenate([identity, iterations.reshape(lanes, 1)], axis=1)
+        unique, position = lane_groups(rows)
+        u = len(unique)
+        seeds = []
+        for lane in unique:
+            starts = env_seeds(eval_keys[lane], e, EVAL_STREAM, int(iterations[lane]))
+            seeds += starts + starts
+        self._ensure_envs(len(self._unique) if self._unique is not None else u)
+        obs = self._vec.eval_reset(seeds).reshape(u, 2 * e, -1)
+        fn = self._eval_fn(e)
+        total = np.zeros((u, 2 * e), np.float64)
+        alive = np.ones((u, 2 * e), bool)
+        for t in range(self.env.max_episode_steps):
+            actions = np.asarray(fn(hparams, view, eval_keys, iterations, np.int32(t), obs[position]))[unique]
+            obs, reward, done = self._vec.eval_step(actions.reshape((u * 2 * e,) + actions.shape[2:]))
+            done = done.reshape(u, 2 * e)
+            total, alive = count_eval_step(total, alive, reward.reshape(u, 2 * e), done, np.zeros_like(done), np)
+            obs = obs.reshape(u, 2 * e, -1)
+            if not alive.any():
+                break
+        self.timing.eval_s += time.perf_counter() - t0
+        return eval_result(total[position], e, np)
+
+    @property
+    def vector_env(self) -> HostVectorEnv | None:
+        """The training/evaluation envs (``None`` before ``reset``)."""
+        return self._vec
+
+    def close(self):
+        """Stop the env workers (also done when the collector is garbage-collected)."""
+        if self._vec is not None:
+            self._vec.close()
+            self._vec = None
+
+    def _set_lanes(self, identity: np.ndarray):
+        self._unique, self._position = lane_groups(identity)
+        self._ensure_envs(len(self._unique))
+
+    def _ensure_envs(self, unique_lanes: int):
+        total = unique_lanes * self.spec.num_envs
+        if self._vec is not None and self._vec.num_envs != total:
+            self.close()
+        if self._vec is None:
+            workers = default_num_workers(total) if self.num_workers is None else self.num_workers
+            self._vec = HostVectorEnv(self.env, total, workers)

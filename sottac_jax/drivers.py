@@ -1,0 +1,291 @@
+"""Drivers: a learner and a collector composed over lanes, laid over the local devices.
+
+A lane is one (hyperparameter point, seed): its ``HParams`` and its raw PRNG
+key. A driver runs every lane of one static configuration in one
+``jit(vmap(...))`` program per phase (init, a chunk of iterations,
+evaluation), its lane axis sharded over a one-dimensional device mesh
+(``LaneMesh``). ``make_driver`` picks the driver for the env family:
+
+- ``JaxDriver``: the scan collector, so a chunk of ``iterations_per_chunk``
+  iterations (rollout, critic, actor) is one ``lax.scan``;
+- ``HostDriver``: the host collector (gymnasium) and one jitted update per
+  iteration.
+
+Both take and return the same ``RunState`` and metrics, so the host loop in
+``sottac_jax.run`` does not know which one it drives.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from sottac_jax import collectors, envs, learner
+from sottac_jax.episodes import EpisodeStats, EvalMetrics, Transition
+from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView, stack_hparams
+
+LANE_AXIS = "lanes"
+
+
+class LaneMesh:
+    """A one-dimensional mesh over the lane axis of every input and output.
+
+    ``width(n)`` is the number of lanes a program runs for ``n`` real ones:
+    a multiple of the device count with at least two lanes per device,
+    because on XLA:CPU a vmap of width 1 rounds differently from a lane of a
+    wider one (the simplifier drops the batch dimension and the dot over the
+    samples sums in another order), and lanes of widths >= 2 agree bit for
+    bit. The extra lanes are copies of the first and are dropped from every
+    output by the caller.
+    """
+
+    def __init__(self, devices=None):
+        self.devices = list(jax.devices() if devices is None else devices)
+        self.mesh = jax.sharding.Mesh(np.asarray(self.devices), (LANE_AXIS,))
+        self.lane = NamedSharding(self.mesh, PartitionSpec(LANE_AXIS))
+        self.replicated = NamedSharding(self.mesh, PartitionSpec())
+
+    @property
+    def num_devices(self) -> int:
+        return len(self.devices)
+
+    def width(self, lanes: int) -> int:
+        per_device = max(2, math.ceil(lanes / self.num_devices))
+        return per_device * self.num_devices
+
+    def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()):
+        """``jax.jit`` with argument ``i`` split over the lanes where ``lane_args[i]``
+        (replicated otherwise) and every output split over the lanes."""
+        shardings = tuple(self.lane if lane else self.replicated for lane in lane_args)
+        return jax.jit(fn, in_shardings=shardings, out_shardings=self.lane, donate_argnums=donate_argnums)
+
+
+class Lanes(NamedTuple):
+    """The per-lane inputs: raw keys ``[L, 2]`` and ``HParams`` of ``[L]`` leaves."""
+
+    keys: np.ndarray
+    hparams: HParams
+
+    def pad(self, width: int) -> "Lanes":
+        """``width`` lanes: these, then copies of the first."""
+        extra = width - self.keys.shape[0]
+        if extra < 0:
+            raise ValueError(f"cannot pad {self.keys.shape[0]} lanes to {width}")
+        take = np.concatenate([np.arange(self.keys.shape[0]), np.zeros((extra,), int)])
+        return Lanes(np.asarray(self.keys)[take], HParams(*(np.asarray(x)[take] for x in self.hparams)))
+
+
+@flax.struct.dataclass
+class RunState:
+    """Everything one lane carries: its learner, its envs (``None`` when the host
+    steps them) and its hyperparameters."""
+
+    learner: LearnerState
+    env: Any
+    hparams: HParams
+
+
+def seed_keys(seeds) -> np.ndarray:
+    """``[S, 2]`` raw PRNG keys, one per run seed."""
+    return np.asarray(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.uint32)))
+
+
+def config_lanes(config, seeds=None) -> Lanes:
+    """The lanes of one point: ``config``'s hyperparameters for each of ``seeds``
+    (default ``config.seeds``), unpadded."""
+    seeds = list(config.seeds if seeds is None else seeds)
+    return Lanes(seed_keys(seeds), stack_hparams([HParams.from_config(config)] * len(seeds)))
+
+
+def _collector_key(key):
+    # The learner uses the other four of these five (learner.init).
+    return jax.random.split(key, 5)[2]
+
+
+class JaxDriver:
+    """Environments stepped inside the jitted scan (gymnax, brax/MJX)."""
+
+    def __init__(self, config, env, mesh: LaneMesh | None = None):
+        self.config = config
+        self.env = env
+        self.mesh = mesh or LaneMesh()
+        self.spec = LearnerSpec.from_config(config, env)
+        spec, k = self.spec, config.iterations_per_chunk
+
+        def init_lane(args):
+            hp, key = args
+            return RunState(
+                learner=learner.init(spec, hp, key),
+                env=collectors.scan_reset(spec, env, _collector_key(key)),
+                hparams=hp,
+            )
+
+        def iteration(state: RunState, _):
+            key, k_roll = jax.random.split(state.learner.key)
+            carry, traj, ep = collectors.scan_rollout(spec, state.hparams, env, state.learner, state.env, k_roll)
+            new, metrics = learner.update(spec, state.hparams, state.learner.replace(key=key), traj, ep)
+            return state.replace(learner=new, env=carry), metrics
+
+        def chunk(state: RunState):
+            return jax.lax.scan(iteration, state, None, length=k)
+
+        # Lanes initialise one after another (lax.map, not vmap): on jaxlib 0.10 the
+        # orthogonal initialisers' batched QRs run side by side and can deadlock
+        # XLA:CPU's intra-op thread pool (every worker waits in ParallelBatchMap).
+        self._init = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
+        self._chunk = self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0)
+        self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
+        self._eval = {}
+
+    def _eval_fn(self, num_episodes: int):
+        if num_episodes not in self._eval:
+            fn = jax.vmap(functools.partial(self._eval_lane, n=num_episodes))
+            self._eval[num_episodes] = self.mesh.jit(fn, (True,))
+        return self._eval[num_episodes]
+
+    def compile(self, lanes: Lanes) -> float:
+        """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
+        start = time.perf_counter()
+        shapes = jax.eval_shape(self._init, lanes.hparams, lanes.keys)
+        self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
+        self._chunk = self._chunk.lower(shapes).compile()
+        for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
+            self._eval[n] = self._eval_fn(n).lower(shapes).compile()
+        return time.perf_counter() - start
+
+    def init(self, lanes: Lanes) -> RunState:
+        return self._init(lanes.hparams, lanes.keys)
+
+    def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
+        return self._chunk(state)
+
+    def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
+        return self._eval_fn(num_episodes)(state)
+
+    def close(self):
+        pass
+
+
+class HostDriver:
+    """Host-stepped environments (gymnasium): the host collector, one jitted update.
+
+    Per iteration, for all lanes at once: the host steps every lane's envs
+    for ``rollout_steps`` steps (one call of a jitted, lane-vmapped ``act``
+    per step), then one jitted ``vmap(learner.update)`` runs critic then
+    actor on the batch. What a batch holds is what the scan collector gives.
+    """
+
+    def __init__(self, config, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
+        self.config = config
+        self.env = env
+        self.mesh = mesh or LaneMesh()
+        self.spec = LearnerSpec.from_config(config, env)
+        self.collector = collectors.HostCollector(self.spec, env, self.mesh.jit, num_workers)
+        self.timing = self.collector.timing
+        self._identity = None
+        spec, horizon = self.spec, config.rollout_steps
+
+        def begin_rollout(state: LearnerState):
+            # As the scan driver's iteration: one split for the rollout, one key per step.
+            key, k_roll = jax.random.split(state.key)
+            return state.replace(key=key), jax.random.split(k_roll, horizon)
+
+        def init_lane(args):
+            hp, key = args
+            return learner.init(spec, hp, key)
+
+        self._init = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
+        self._begin = self.mesh.jit(jax.vmap(begin_rollout), (True,))
+        self._update = self.mesh.jit(
+            jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True), donate_argnums=1
+        )
+
+    def compile(self, lanes: Lanes) -> float:
+        """Start the env workers; compile init, act, update and evaluation's act for ``lanes``."""
+        start = time.perf_counter()
+        shapes = jax.eval_shape(self._init, lanes.hparams, lanes.keys)
+        hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
+        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        self.collector._set_lanes(self._identity)
+        traj, ep = self._batch_shapes(lanes.keys.shape[0])
+        step_keys = jax.eval_shape(self._begin, shapes)[1]
+        view = PolicyView(shapes.policy_params, shapes.obs_stats)
+        self.collector.compile(hp, view, step_keys, sorted({self.config.eval_episodes, self.config.final_eval_episodes}))
+        self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
+        self._begin = self._begin.lower(shapes).compile()
+        self._update = self._update.lower(hp, shapes, traj, ep).compile()
+        return time.perf_counter() - start
+
+    def init(self, lanes: Lanes) -> RunState:
+        """Fresh learners for the lanes and freshly seeded, reset training envs."""
+        state = self._init(lanes.hparams, lanes.keys)
+        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
+        self.collector.reset(self._identity, np.asarray(lanes.keys))
+        return RunState(learner=state, env=None, hparams=jax.device_put(lanes.hparams, self.mesh.lane))
+
+    def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
+        """One batch of every lane: ``(state with its keys advanced, Transition [L, T, N, ...], EpisodeStats [L])``."""
+        ls, step_keys = self._begin(state.learner)
+        traj, ep = self.collector.rollout(state.hparams, PolicyView(ls.policy_params, ls.obs_stats), step_keys)
+        return state.replace(learner=ls), traj, ep
+
+    def update(self, state: RunState, traj: Transition, ep: EpisodeStats) -> tuple[RunState, IterationMetrics]:
+        """Critic then actor of every lane on its batch."""
+        t0 = time.perf_counter()
+        ls, metrics = self._update(state.hparams, state.learner, traj, ep)
+        jax.block_until_ready(ls.policy_params)
+        self.timing.update_s += time.perf_counter() - t0
+        return state.replace(learner=ls), metrics
+
+    def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
+        """``iterations_per_chunk`` iterations; metrics ``[L, K]`` (numpy)."""
+        rows = []
+        for _ in range(self.config.iterations_per_chunk):
+            state, traj, ep = self.rollout(state)
+            state, metrics = self.update(state, traj, ep)
+            rows.append(metrics)
+        stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs], axis=1), *rows)
+        return state, IterationMetrics(*stacked)
+
+    def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
+        ls = state.learner
+        view = PolicyView(ls.policy_params, ls.obs_stats)
+        return self.collector.evaluate(state.hparams, view, ls.eval_key, ls.iteration, self._identity, num_episodes)
+
+    def close(self):
+        self.collector.close()
+
+    def _batch_shapes(self, lanes: int):
+        cfg, space = self.config, self.env.action_space
+        horizon, n, obs_dim = cfg.rollout_steps, cfg.num_envs, self.env.obs_dim
+        act_shape = () if space.discrete else (space.action_dim,)
+        sds = jax.ShapeDtypeStruct
+        traj = Transition(
+            obs=sds((lanes, horizon, n, obs_dim), jnp.float32),
+            action=sds((lanes, horizon, n) + act_shape, jnp.int32 if space.discrete else jnp.float32),
+            reward=sds((lanes, horizon, n), jnp.float32),
+            terminated=sds((lanes, horizon, n), jnp.bool_),
+            truncated=sds((lanes, horizon, n), jnp.bool_),
+            next_obs=sds((lanes, horizon, n, obs_dim), jnp.float32),
+            time_index=sds((lanes, horizon, n), jnp.int32),
+        )
+        ep = EpisodeStats(sds((lanes,), jnp.float32), sds((lanes,), jnp.float32), sds((lanes,), jnp.int32))
+        return traj, ep
+
+
+def make_driver(config, mesh: LaneMesh | None = None, num_workers: int | None = None):
+    """The driver for ``config.env``'s family."""
+    spec = envs.get_spec(config.env)
+    env = spec.make()
+    if spec.host:
+        return HostDriver(config, env, mesh, num_workers=num_workers)
+    return JaxDriver(config, env, mesh)

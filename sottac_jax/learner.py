@@ -1,0 +1,393 @@
+"""The learner: critic then actor on a batch, as pure module-level functions.
+
+A learner is described by two things:
+
+- ``LearnerSpec``: the static choices (shapes, method, solver, filter,
+  network widths, batch layout, iteration counts); frozen and hashable, it
+  selects the program;
+- ``HParams``: the continuous hyperparameters (step sizes, damping,
+  discount, reward scale, the Gaussian policy's std bounds, solver
+  tolerances), a pytree of scalars traced per lane, so that a grid of them
+  runs as one ``jit(vmap(...))`` program.
+
+``init``, ``update``, ``act`` and ``eval_actions`` are pure and unbatched (one
+lane); drivers vmap them over lanes of ``(HParams, key)``. ``update`` is one
+iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
+
+1. critic first, on the fast timescale: ``critic_epochs`` Adam passes of
+   semi-gradient TD(0) over the batch;
+2. one actor step (``sottac_jax.methods.actor_step``) with the updated
+   critic's ``Â`` and ``Q̂``, so that the critic is quasi-static during it
+   (the two-timescale argument that drops ``H12``, paper §3.3).
+
+Observations are normalised (when ``normalize_obs``) with the statistics of
+earlier batches only; this batch is merged into them after the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import chex
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sottac_jax import critics, methods
+from sottac_jax.envs.base import ActionSpace
+from sottac_jax.episodes import EpisodeStats, Transition
+from sottac_jax.policies import GaussianMLP, LinearSoftmax
+
+Params = Any
+
+
+class HParams(NamedTuple):
+    """The traced hyperparameters of one lane (float32 scalars; ``[L]`` stacked).
+
+    ``actor_lr`` is the initial value of the actor's schedule; ``damping`` is
+    λ (< 0, acgn1/acgn2) or δ (> 0, npg).
+    """
+
+    actor_lr: chex.Array
+    damping: chex.Array
+    critic_lr: chex.Array
+    gamma: chex.Array
+    reward_scale: chex.Array
+    init_std: chex.Array
+    std_min: chex.Array
+    std_max: chex.Array
+    cg_tol: chex.Array
+    inner_step_size: chex.Array
+
+    @classmethod
+    def from_config(cls, config) -> "HParams":
+        """The config's values as float32 scalars (what a lane traces)."""
+        return cls(*(np.float32(getattr(config, name)) for name in cls._fields))
+
+
+TRACED = HParams._fields
+
+
+def stack_hparams(points: list[HParams]) -> HParams:
+    """``[L]``-stacked hyperparameters, one row per lane."""
+    return HParams(*(np.stack([np.float32(getattr(p, f)) for p in points]) for f in HParams._fields))
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerSpec:
+    """The static choices of a learner; ``from_config`` reads them off a ``TrainConfig``."""
+
+    obs_dim: int
+    action_space: ActionSpace
+    method: str
+    solver: str
+    max_iters: int
+    curvature_filter: str
+    lanczos_iters: int
+    q_baseline: str
+    critic_hidden: tuple[int, ...]
+    policy_hidden: tuple[int, ...]
+    num_envs: int
+    rollout_steps: int
+    critic_epochs: int
+    critic_minibatches: int
+    occupancy_weight: bool
+    normalize_obs: bool
+    actor_schedule: str
+    num_iterations: int
+
+    @classmethod
+    def from_config(cls, config, env) -> "LearnerSpec":
+        """``config``'s static fields for ``env`` (anything with ``obs_dim`` and ``action_space``)."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in ("obs_dim", "action_space")]
+        values = {name: getattr(config, name) for name in names}
+        values["critic_hidden"] = tuple(config.critic_hidden)
+        values["policy_hidden"] = tuple(config.policy_hidden)
+        return cls(obs_dim=env.obs_dim, action_space=env.action_space, **values)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    def policy(self, hp: HParams | None = None):
+        """Linear softmax for discrete actions (paper §4.1), Gaussian MLP otherwise (§4.2)."""
+        space = self.action_space
+        if space.discrete:
+            return LinearSoftmax(obs_dim=self.obs_dim, num_actions=space.num_actions)
+        std = {} if hp is None else dict(std_min=hp.std_min, std_max=hp.std_max, init_std=hp.init_std)
+        return GaussianMLP(
+            obs_dim=self.obs_dim,
+            action_dim=space.action_dim,
+            action_low=space.low,
+            action_high=space.high,
+            hidden=self.policy_hidden,
+            **std,
+        )
+
+    @property
+    def critic(self) -> critics.ValueCritic:
+        return critics.ValueCritic(obs_dim=self.obs_dim, hidden=self.critic_hidden)
+
+    def actor(self, hp: HParams) -> methods.ActorConfig:
+        return methods.ActorConfig(
+            method=self.method,
+            damping=hp.damping,
+            solver=self.solver,
+            max_iters=self.max_iters,
+            cg_tol=hp.cg_tol,
+            inner_step_size=hp.inner_step_size,
+            curvature_filter=self.curvature_filter,
+            lanczos_iters=self.lanczos_iters,
+            q_baseline=self.q_baseline,
+        )
+
+
+class RunningStats(NamedTuple):
+    """Running mean and variance of observations ``[obs_dim]`` (Chan et al. merge)."""
+
+    mean: chex.Array
+    var: chex.Array
+    count: chex.Array
+
+
+def init_stats(obs_dim: int) -> RunningStats:
+    return RunningStats(
+        mean=jnp.zeros((obs_dim,), jnp.float32),
+        var=jnp.ones((obs_dim,), jnp.float32),
+        count=jnp.asarray(1e-4, jnp.float32),
+    )
+
+
+def update_stats(stats: RunningStats, obs: chex.Array) -> RunningStats:
+    """Merge a batch ``obs [N, obs_dim]`` into the running moments."""
+    n = jnp.asarray(obs.shape[0], jnp.float32)
+    mean_b = jnp.mean(obs, axis=0)
+    var_b = jnp.var(obs, axis=0)
+    total = stats.count + n
+    delta = mean_b - stats.mean
+    mean = stats.mean + delta * n / total
+    m2 = stats.var * stats.count + var_b * n + delta**2 * stats.count * n / total
+    return RunningStats(mean=mean, var=m2 / total, count=total)
+
+
+def normalize(stats: RunningStats, obs: chex.Array) -> chex.Array:
+    return jnp.clip((obs - stats.mean) / jnp.sqrt(stats.var + 1e-8), -10.0, 10.0)
+
+
+@flax.struct.dataclass
+class LearnerState:
+    """What one lane's learner carries between iterations (a pytree, stacked over lanes).
+
+    ``mean_return`` / ``episode_length`` are the latest iteration's training
+    episodes (carried over iterations in which none completed).
+    """
+
+    policy_params: Params
+    critic_params: Params
+    critic_opt_state: Any
+    obs_stats: RunningStats
+    key: chex.PRNGKey
+    eval_key: chex.PRNGKey
+    iteration: chex.Array
+    env_steps: chex.Array
+    mean_return: chex.Array
+    episode_length: chex.Array
+
+
+class PolicyView(NamedTuple):
+    """The part of ``LearnerState`` that acting reads (keeps a host step's dispatch small)."""
+
+    policy_params: Params
+    obs_stats: RunningStats
+
+
+class IterationMetrics(NamedTuple):
+    """Per-iteration metrics (scalars per lane; ``[K]`` from a chunk).
+
+    ``solver_iterations`` / ``solver_residual`` are CG's iterations and
+    residual norm, or the inner iteration's count and residual, whichever
+    solver ran (0 for vanilla). ``finite`` is whether the parameters are.
+    """
+
+    env_steps: chex.Array
+    mean_return: chex.Array
+    episode_length: chex.Array
+    episodes: chex.Array
+    critic_loss: chex.Array
+    grad_norm: chex.Array
+    step_norm: chex.Array
+    rejected: chex.Array
+    solver_iterations: chex.Array
+    solver_residual: chex.Array
+    curvature: chex.Array
+    entropy: chex.Array
+    actor_lr: chex.Array
+    finite: chex.Array
+
+
+def _critic_optimizer(hp: HParams) -> optax.GradientTransformation:
+    # Adam's state does not depend on its step size, so the traced step size is
+    # applied where the transformation is built, once per update.
+    return optax.adam(hp.critic_lr)
+
+
+def actor_step_size(spec: LearnerSpec, hp: HParams, iteration: chex.Array) -> chex.Array:
+    """α at ``iteration``: constant, or linear from ``actor_lr`` to 0 over the run."""
+    if spec.actor_schedule == "linear":
+        return optax.linear_schedule(hp.actor_lr, 0.0, spec.num_iterations)(iteration)
+    return optax.constant_schedule(hp.actor_lr)(iteration)
+
+
+def init(spec: LearnerSpec, hp: HParams, key: chex.PRNGKey) -> LearnerState:
+    """A fresh learner. ``key`` splits five ways; the third is the collector's
+    (its environments' resets), so that the learner's streams do not depend
+    on how the batches are collected."""
+    k_pi, k_v, _, k_run, k_eval = jax.random.split(key, 5)
+    critic_params = spec.critic.init(k_v)
+    return LearnerState(
+        policy_params=spec.policy(hp).init(k_pi),
+        critic_params=critic_params,
+        critic_opt_state=_critic_optimizer(hp).init(critic_params),
+        obs_stats=init_stats(spec.obs_dim),
+        key=k_run,
+        eval_key=k_eval,
+        iteration=jnp.zeros((), jnp.int32),
+        env_steps=jnp.zeros((), jnp.int32),
+        mean_return=jnp.zeros((), jnp.float32),
+        episode_length=jnp.zeros((), jnp.float32),
+    )
+
+
+def normalize_obs(spec: LearnerSpec, state, obs: chex.Array) -> chex.Array:
+    """``obs [..., obs_dim]`` as the policy and critic see them."""
+    return normalize(state.obs_stats, obs) if spec.normalize_obs else obs
+
+
+def act(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: chex.Array) -> chex.Array:
+    """Sampled actions ``[N, ...]`` for raw ``obs [N, obs_dim]`` and the policy's
+    ``noise [N, ...]``; ``state`` is a ``LearnerState`` or a ``PolicyView``."""
+    sample = jax.vmap(spec.policy(hp).sample_from_noise, in_axes=(None, 0, 0))
+    return sample(state.policy_params, normalize_obs(spec, state, obs), noise)
+
+
+def eval_actions(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: chex.Array,
+                 num_sampled: int) -> chex.Array:
+    """Evaluation's mix: the first ``num_sampled`` of ``obs [n, obs_dim]`` act by
+    sampling (with ``noise [n, ...]``), the rest greedily (the policy's mode)."""
+    policy = spec.policy(hp)
+    x = normalize_obs(spec, state, obs)
+    sampled = jax.vmap(policy.sample_from_noise, in_axes=(None, 0, 0))(state.policy_params, x, noise)
+    modes = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, x).astype(sampled.dtype)
+    greedy = jnp.arange(obs.shape[0]) >= num_sampled
+    return jnp.where(greedy.reshape((-1,) + (1,) * (modes.ndim - 1)), modes, sampled)
+
+
+def _critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key):
+    """``critic_epochs`` Adam passes of TD(0) over a batch of ``[T, N, ...]`` arrays.
+
+    Each pass shuffles the rollout's ``T`` time steps and splits them into
+    ``critic_minibatches`` minibatches, each holding every env's transitions
+    at its time steps: a permutation of ``T`` rather than of ``T × N``
+    samples, because XLA:CPU sorts (which ``permutation`` is) cost more than
+    the critic's own gradients at this size.
+    """
+    critic, opt = spec.critic, _critic_optimizer(hp)
+    loss_grad = jax.value_and_grad(
+        lambda p, o, r, d, o2: critics.critic_loss(critic, p, o, r, d, o2, hp.gamma)
+    )
+    n_mb = spec.critic_minibatches
+    data = (traj.obs, traj.reward, traj.terminated, traj.next_obs)
+
+    def epoch(carry, epoch_key):
+        params, opt_state = carry
+        batch = data
+        if n_mb > 1:
+            perm = jax.random.permutation(epoch_key, traj.obs.shape[0])
+            batch = jax.tree.map(lambda x: x[perm], batch)
+        batch = jax.tree.map(lambda x: x.reshape((n_mb, -1) + x.shape[2:]), batch)
+
+        def minibatch(carry, mb):
+            params, opt_state = carry
+            loss, grads = loss_grad(params, *mb)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), loss
+
+        (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), batch)
+        return (params, opt_state), jnp.mean(losses)
+
+    (params, opt_state), losses = jax.lax.scan(
+        epoch, (params, opt_state), jax.random.split(key, spec.critic_epochs)
+    )
+    return params, opt_state, losses[-1]
+
+
+def _all_finite(tree) -> chex.Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition,
+           ep: EpisodeStats) -> tuple[LearnerState, IterationMetrics]:
+    """Critic then actor on one batch ``traj [T, N, ...]`` of raw observations;
+    ``ep`` holds the training episodes that ended in it."""
+    key, k_critic = jax.random.split(state.key)
+    policy = spec.policy(hp)
+    raw_obs = traj.obs.reshape((-1, traj.obs.shape[-1]))
+    traj = traj._replace(
+        obs=normalize_obs(spec, state, traj.obs),
+        next_obs=normalize_obs(spec, state, traj.next_obs),
+        reward=traj.reward * hp.reward_scale,
+    )
+    critic_params, critic_opt_state, critic_loss = _critic_update(
+        spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic
+    )
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
+    est = critics.estimates(spec.critic, critic_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
+                            hp.gamma)
+    if spec.occupancy_weight:
+        occupancy = jnp.power(hp.gamma, flat.time_index.astype(jnp.float32))
+    else:
+        occupancy = jnp.ones_like(flat.reward)
+    batch = methods.ActorBatch(
+        obs=flat.obs, actions=flat.action, advantages=est.advantages, q_values=est.q_t, occupancy=occupancy
+    )
+    actor_lr = actor_step_size(spec, hp, state.iteration)
+    policy_params, info = methods.actor_step(spec.actor(hp), policy.log_prob, state.policy_params, batch, actor_lr)
+    entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(state.policy_params, flat.obs))
+    obs_stats = update_stats(state.obs_stats, raw_obs) if spec.normalize_obs else state.obs_stats
+
+    completed = ep.count > 0
+    mean_return = jnp.where(completed, ep.return_sum / jnp.maximum(ep.count, 1), state.mean_return)
+    episode_length = jnp.where(completed, ep.length_sum / jnp.maximum(ep.count, 1), state.episode_length)
+    env_steps = state.env_steps + spec.batch_size
+    new_state = state.replace(
+        policy_params=policy_params,
+        critic_params=critic_params,
+        critic_opt_state=critic_opt_state,
+        obs_stats=obs_stats,
+        key=key,
+        iteration=state.iteration + 1,
+        env_steps=env_steps,
+        mean_return=mean_return,
+        episode_length=episode_length,
+    )
+    metrics = IterationMetrics(
+        env_steps=env_steps,
+        mean_return=mean_return,
+        episode_length=episode_length,
+        episodes=ep.count,
+        critic_loss=critic_loss,
+        grad_norm=info.grad_norm,
+        step_norm=info.step_norm,
+        rejected=info.rejected,
+        solver_iterations=info.solver_iterations,
+        solver_residual=info.solver_residual,
+        curvature=info.curvature,
+        entropy=entropy,
+        actor_lr=jnp.asarray(actor_lr, jnp.float32),
+        finite=_all_finite((policy_params, critic_params)),
+    )
+    return new_state, metrics

@@ -1,0 +1,189 @@
+"""Sweeps: a grid of hyperparameter points × seeds, checked, summarised and written.
+
+``sottac_jax.run.run_sweep`` runs the lanes; this module says which grids
+are valid (``validate_grid``), what a point's row of ``sweep.csv`` holds
+(``sweep_summary``: the final return's mean, std, median, IQM and worst seed,
+steps to threshold as ``experiments.train`` defines them, the rejected-step
+fraction) and draws ``sweep.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sottac_jax.config import TrainConfig
+from sottac_jax.learner import TRACED
+
+# What a grid may not sweep: they say what is compared, not how it is trained.
+NOT_SWEPT = ("env", "method", "seeds")
+
+
+def sweepable() -> list[str]:
+    return [f.name for f in dataclasses.fields(TrainConfig) if f.name not in NOT_SWEPT]
+
+
+def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
+    """``grid`` as ``{name: tuple of values}``, or ``ValueError`` saying what is wrong.
+
+    Checks the names, that every list is non-empty without repeats, and that
+    every point's config validates (range and sign of each value).
+    """
+    names = sweepable()
+    out = {}
+    for name, values in grid.items():
+        if name not in names:
+            raise ValueError(f"unknown hyperparameter {name!r} in the grid; valid: {', '.join(names)}")
+        values = tuple(values)
+        if not values:
+            raise ValueError(f"grid {name}: give at least one value")
+        repeated = sorted({repr(v) for v in values if values.count(v) > 1})
+        if repeated:
+            raise ValueError(f"grid {name}: each value may appear once; repeated: {', '.join(repeated)}")
+        for value in values:
+            try:
+                config.replace(**{name: value}).validate()
+            except ValueError as err:
+                raise ValueError(f"grid {name}={value!r}: {err}") from None
+        out[name] = values
+    return out
+
+
+def traced_and_static(grid: dict) -> tuple[list[str], list[str]]:
+    """The grid's names that are lanes of one program, and those that need a program each."""
+    return [n for n in grid if n in TRACED], [n for n in grid if n not in TRACED]
+
+
+def sweep_summary(config, grid, points, seeds, rows, final, failures, threshold, common) -> dict:
+    """``summary.json`` of a sweep: one entry per point, ranked by mean final return."""
+    from sottac_jax.run import final_stats, mean_curve_steps_to_threshold, summarize_seeds
+
+    entries = []
+    for i, point in enumerate(points):
+        own = [r for r in rows if all(r.get(n) == v for n, v in point.values.items())]
+        fin = {s: final[(i, s)] for s in seeds if (i, s) in final}
+        per_seed = summarize_seeds(own, seeds, fin, threshold)
+        stats = final_stats([s["final_return"] for s in per_seed])
+        errors = [failures[(i, s)] for s in seeds if (i, s) in failures]
+        rejected = [r["rejected"] for r in own]
+        entries.append(
+            {
+                "point": i,
+                **point.values,
+                "status": "ok" if not errors else "nonfinite",
+                "nonfinite_seeds": [s for s in seeds if (i, s) in failures],
+                "final_return_mean": stats["mean"],
+                "final_return_std": stats["std"],
+                "final_return_median": stats["median"],
+                "final_return_iqm": stats["iqm"],
+                "final_return_worst": stats["worst"],
+                "mean_curve_steps_to_threshold": mean_curve_steps_to_threshold(own, seeds, threshold)
+                if not errors else None,
+                "steps_to_threshold": [s["steps_to_threshold"] for s in per_seed],
+                "rejected_fraction": float(np.mean(rejected)) if rejected else None,
+                "seeds": per_seed,
+                "errors": errors,
+            }
+        )
+    ranked = sorted(entries, key=lambda e: (e["final_return_mean"] is None, -(e["final_return_mean"] or 0.0)))
+    traced, static = traced_and_static(grid)
+    return {
+        "status": "ok" if not failures else "nonfinite",
+        "env": config.env,
+        "method": config.method,
+        "grid": {k: list(v) for k, v in grid.items()},
+        "traced": traced,
+        "static": static,
+        "seed_list": list(seeds),
+        "return_threshold": threshold,
+        "points": ranked,
+        **common,
+    }
+
+
+SWEEP_COLUMNS = ("final_return_mean", "final_return_std", "final_return_median", "final_return_iqm",
+                 "final_return_worst", "mean_curve_steps_to_threshold", "rejected_fraction", "status")
+
+
+def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, summary, threshold):
+    from sottac_jax.run import atomic_folder, write_metrics, write_timing, _fmt
+
+    names = list(grid)
+
+    def write(tmp: Path):
+        base = {"base": config.to_dict(), "grid": {k: list(v) for k, v in grid.items()}}
+        (tmp / "config.json").write_text(json.dumps(base, indent=2) + "\n")
+        write_metrics(tmp / "metrics.csv", log.rows, extra_columns=names)
+        write_timing(tmp / "timing.csv", log.timing)
+        by_point = sorted(summary["points"], key=lambda e: e["point"])
+        with open(tmp / "sweep.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(names + list(SWEEP_COLUMNS) + [f"steps_to_threshold_{s}" for s in seeds])
+            for e in by_point:
+                writer.writerow([_fmt(e[n]) for n in names] + [_fmt(e[c]) for c in SWEEP_COLUMNS]
+                                + [_fmt(x) for x in e["steps_to_threshold"]])
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        plot_sweep(tmp / "sweep.png", config, grid, by_point, seeds)
+
+    atomic_folder(out_dir, write)
+
+
+def _point_finals(entry) -> np.ndarray:
+    return np.asarray([s["final_return"] for s in entry["seeds"] if s["final_return"] is not None], float)
+
+
+def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
+    """Final return against each swept hyperparameter (mean ± std over seeds), or a heatmap of two."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(grid)
+    title = f"{config.env} / {config.method}: final return over {len(seeds)} seeds"
+    if len(names) == 2:
+        a, b = names
+        va, vb = list(grid[a]), list(grid[b])
+        mean = np.full((len(va), len(vb)), np.nan)
+        for e in entries:
+            x = _point_finals(e)
+            if x.size:
+                mean[va.index(e[a]), vb.index(e[b])] = x.mean()
+        fig, ax = plt.subplots(figsize=(1.6 + 1.1 * len(vb), 1.4 + 0.8 * len(va)))
+        im = ax.imshow(mean, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(vb)), [str(v) for v in vb])
+        ax.set_yticks(range(len(va)), [str(v) for v in va])
+        ax.set_xlabel(b)
+        ax.set_ylabel(a)
+        for i in range(len(va)):
+            for j in range(len(vb)):
+                text = "div." if np.isnan(mean[i, j]) else f"{mean[i, j]:.1f}"
+                ax.text(j, i, text, ha="center", va="center", color="w", fontsize=8)
+        fig.colorbar(im, ax=ax, label="mean final return")
+        ax.set_title(title, fontsize=9)
+    else:
+        fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+        for ax, name in zip(axes[0], names):
+            values = list(grid[name])
+            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+            xs = values if numeric else list(range(len(values)))
+            finals = [np.concatenate([_point_finals(e) for e in entries if e[name] == v] or [np.zeros(0)])
+                      for v in values]
+            mean = np.array([f.mean() if f.size else np.nan for f in finals])
+            std = np.array([f.std() if f.size else np.nan for f in finals])
+            ax.plot(xs, mean, "o-")
+            ax.fill_between(xs, mean - std, mean + std, alpha=0.25)
+            if numeric and min(values) > 0 and max(values) / min(values) >= 10:
+                ax.set_xscale("log")
+            if not numeric:
+                ax.set_xticks(xs, [str(v) for v in values])
+            ax.set_xlabel(name)
+            ax.set_ylabel("final return (mean ± std)")
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
