@@ -4,7 +4,7 @@
     python -m experiments.bench_lunarlander --method npg --workers 0 --repeats 3
 
 Both numbers use the same vector env configuration: ``seeds × num_envs``
-gymnasium envs over ``--workers`` processes (``sottac_jax.envs.host``). The
+gymnasium envs over ``--workers`` processes (``sottac_jax.envs.host_vector``). The
 raw rate steps it with uniformly random actions and nothing else; the
 trainer's rate is ``HostDriver.chunk`` in steady state (compile and a warm-up
 chunk excluded): per-step jitted ``act`` for all seeds plus one jitted update
@@ -23,7 +23,7 @@ import numpy as np
 
 def raw_rate(env, num_envs: int, num_workers: int, steps: int, seed: int = 0) -> float:
     """Env-steps/s of ``HostVectorEnv`` under random actions for ``steps`` vector steps."""
-    from sottac_jax.envs.host import HostVectorEnv
+    from sottac_jax.envs.host_vector import HostVectorEnv
 
     rng = np.random.default_rng(seed)
     space = env.action_space
@@ -59,17 +59,16 @@ def main(argv=None) -> int:
     from sottac_jax import envs
     from sottac_jax.config import PAPER_SEEDS
     from sottac_jax.defaults import default_config
-    from sottac_jax.envs.host import HostDriver
-    from sottac_jax.run import seed_keys
+    from sottac_jax.drivers import HostDriver, config_lanes
 
     seeds = tuple(PAPER_SEEDS[: args.seeds]) + tuple(range(max(0, args.seeds - len(PAPER_SEEDS))))
     config = default_config(args.env, args.method, seeds=seeds).validate()
     env = envs.make_env(args.env)
     driver = HostDriver(config, env, num_workers=args.workers)
     total_envs = len(seeds) * config.num_envs
-    keys = seed_keys(seeds)
+    keys = config_lanes(config)
     compile_s = driver.compile(keys)
-    workers = driver.vector_env.num_workers
+    workers = driver.collector.vector_env.num_workers
     print(
         f"{config.env} / {config.method}: {len(seeds)} seeds x {config.num_envs} envs = {total_envs} envs, "
         f"{workers} worker process(es); batch {config.rollout_steps} steps x {config.num_envs} envs "

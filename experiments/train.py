@@ -12,82 +12,20 @@ status 3 and leaves its files marked ``"status": "nonfinite"``.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import datetime
 import sys
-import typing
 from pathlib import Path
 
-from sottac_jax import envs
+from experiments import cli
 from sottac_jax.config import TrainConfig
-from sottac_jax.defaults import default_config, default_overrides
-from sottac_jax.methods import METHODS
-
-_SPECIAL = {"env", "method", "seeds", "total_steps"}
 
 
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
+def build_parser(argv=None):
+    return cli.build_parser("python -m experiments.train", __doc__.split("\n\n")[0], argv)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    base = TrainConfig()
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.train",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    parser.add_argument("--env", default=base.env, help=f"environment: {envs.valid_names()}")
-    parser.add_argument("--method", default=base.method, help=f"one of {', '.join(METHODS)}")
-    parser.add_argument("--seeds", type=int, nargs="+", default=list(base.seeds), help="run seeds (distinct)")
-    parser.add_argument(
-        "--total-steps",
-        type=int,
-        default=None,
-        help=f"environment steps per seed (default: per env; cartpole {default_config().total_steps})",
-    )
-    parser.add_argument("--out", default=None, help="output folder, created by the run (default: a new runs/<...>)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    hints = typing.get_type_hints(TrainConfig)
-    tuned = default_overrides(base.env, base.method)
-    group = parser.add_argument_group(
-        "hyperparameters", "defaults shown are TrainConfig's; tuned per (env, method) values replace them "
-        "unless the flag is given (sottac_jax/defaults.py)"
-    )
-    for field in dataclasses.fields(TrainConfig):
-        if field.name in _SPECIAL:
-            continue
-        hint = hints[field.name]
-        help_text = field.metadata["help"]
-        if field.name in tuned:
-            help_text += f" [cartpole/acgn2: {tuned[field.name]}]"
-        kwargs = dict(default=None, help=help_text + f" (TrainConfig default: {field.default})")
-        if hint is bool:
-            kwargs["action"] = argparse.BooleanOptionalAction
-        elif typing.get_origin(hint) is tuple:
-            kwargs.update(type=int, nargs="*", metavar="N")
-        else:
-            kwargs["type"] = hint
-        group.add_argument(_flag(field.name), **kwargs)
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Tuned defaults for (env, method), then every flag that was given."""
-    if args.method not in METHODS:
-        raise ValueError(f"unknown method {args.method!r}; valid methods: {', '.join(METHODS)}")
-    envs.get_spec(args.env)
-    overrides = {"seeds": tuple(args.seeds)}
-    if args.total_steps is not None:
-        overrides["total_steps"] = args.total_steps
-    for field in dataclasses.fields(TrainConfig):
-        if field.name in _SPECIAL:
-            continue
-        value = getattr(args, field.name)
-        if value is not None:
-            overrides[field.name] = tuple(value) if isinstance(value, list) else value
-    return default_config(args.env, args.method, **overrides).validate()
+def config_from_args(args) -> TrainConfig:
+    return cli.config_from_args(args)
 
 
 def default_out_dir(config: TrainConfig) -> Path:
@@ -102,7 +40,7 @@ def default_out_dir(config: TrainConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         config = config_from_args(args)
@@ -114,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from sottac_jax.run import NonFiniteError, run_experiment
 
+    cli.note_rounding(config)
     try:
         summary = run_experiment(config, out, progress=not args.quiet)
     except NonFiniteError as err:

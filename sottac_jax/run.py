@@ -42,6 +42,9 @@ EVAL_COLUMNS = {"stochastic_return": "eval_return", "greedy_return": "eval_greed
 ITERATION_COLUMNS = tuple(f for f in IterationMetrics._fields if f != "finite")
 METRIC_COLUMNS = ("seed", "iteration") + ITERATION_COLUMNS + tuple(EVAL_COLUMNS[f] for f in EvalMetrics._fields)
 TIMING_COLUMNS = ("chunk", "env_steps", "chunk_s", "eval_s", "wall_s")
+# A sweep's metrics.csv names each swept hyperparameter's column with this prefix
+# (``hp_actor_lr``), apart from the metrics (``actor_lr`` is the schedule's value).
+HP_PREFIX = "hp_"
 
 
 class NonFiniteError(RuntimeError):
@@ -93,6 +96,8 @@ def _fmt(value) -> str:
         return str(int(value))
     if isinstance(value, str):
         return value
+    if isinstance(value, (tuple, list)):  # network widths, as --grid takes them
+        return "/".join(str(int(v)) for v in value)
     return repr(float(value))
 
 
@@ -211,7 +216,7 @@ def _run_group(group: _Group, points: list[Point], seeds: list[int], mesh: LaneM
         k = config.iterations_per_chunk
         failures: dict[tuple, str] = {}
         alive = np.ones((n_real,), bool)
-        extras = [{name: points[p].values[name] for name in swept} for p, _ in lane_ids]
+        extras = [{HP_PREFIX + name: points[p].values[name] for name in swept} for p, _ in lane_ids]
         train_s = 0.0
         last_ev = None
         for chunk in range(config.num_chunks):

@@ -60,11 +60,11 @@ def traced_and_static(grid: dict) -> tuple[list[str], list[str]]:
 
 def sweep_summary(config, grid, points, seeds, rows, final, failures, threshold, common) -> dict:
     """``summary.json`` of a sweep: one entry per point, ranked by mean final return."""
-    from sottac_jax.run import final_stats, mean_curve_steps_to_threshold, summarize_seeds
+    from sottac_jax.run import HP_PREFIX, final_stats, mean_curve_steps_to_threshold, summarize_seeds
 
     entries = []
     for i, point in enumerate(points):
-        own = [r for r in rows if all(r.get(n) == v for n, v in point.values.items())]
+        own = [r for r in rows if all(r.get(HP_PREFIX + n) == v for n, v in point.values.items())]
         fin = {s: final[(i, s)] for s in seeds if (i, s) in final}
         per_seed = summarize_seeds(own, seeds, fin, threshold)
         stats = final_stats([s["final_return"] for s in per_seed])
@@ -110,14 +110,14 @@ SWEEP_COLUMNS = ("final_return_mean", "final_return_std", "final_return_median",
 
 
 def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, summary, threshold):
-    from sottac_jax.run import atomic_folder, write_metrics, write_timing, _fmt
+    from sottac_jax.run import HP_PREFIX, _fmt, atomic_folder, write_metrics, write_timing
 
     names = list(grid)
 
     def write(tmp: Path):
         base = {"base": config.to_dict(), "grid": {k: list(v) for k, v in grid.items()}}
         (tmp / "config.json").write_text(json.dumps(base, indent=2) + "\n")
-        write_metrics(tmp / "metrics.csv", log.rows, extra_columns=names)
+        write_metrics(tmp / "metrics.csv", log.rows, extra_columns=[HP_PREFIX + n for n in names])
         write_timing(tmp / "timing.csv", log.timing)
         by_point = sorted(summary["points"], key=lambda e: e["point"])
         with open(tmp / "sweep.csv", "w", newline="") as f:

@@ -187,14 +187,14 @@ def _reacher_config(**overrides):
 
 
 def test_train_chunk_on_reacher_is_finite():
-    """One jitted training chunk through ``make_train``: finite metrics, episodes counted."""
-    from sottac_jax.train import make_train
+    """One jitted training chunk through the scan driver: finite metrics, episodes counted."""
+    from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
 
     config = _reacher_config(num_envs=4, rollout_steps=50, iterations_per_chunk=1, critic_epochs=2)
-    env = make_env("reacher")
-    trainer = make_train(config, env)
-    state, metrics = jax.jit(lambda key: trainer.train_chunk(trainer.init(key)))(jax.random.PRNGKey(42))
-    metrics = jax.tree.map(np.asarray, metrics)
+    driver = JaxDriver(config, make_env("reacher"), LaneMesh())
+    state, metrics = driver.chunk(driver.init(config_lanes(config, [42, 43])))
+    metrics = jax.tree.map(lambda x: np.asarray(x)[0], metrics)
+    state = jax.tree.map(lambda x: np.asarray(x)[0], state.learner)
     assert metrics.finite.all()
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(metrics))
     assert int(metrics.episodes[0]) == 4  # every env truncated once (the batch starts at a reset)

@@ -20,8 +20,10 @@ import pytest
 from sottac_jax import xla_cpu
 from sottac_jax.defaults import default_config
 from sottac_jax.envs import make_env
-from sottac_jax.run import seed_keys
-from sottac_jax.train import EpisodeStats, Transition, make_train
+from sottac_jax import learner
+from sottac_jax.drivers import seed_keys
+from sottac_jax.episodes import EpisodeStats, Transition
+from sottac_jax.learner import HParams, LearnerSpec
 
 SEEDS = (42, 100, 2026, 777, 1234)
 
@@ -68,7 +70,7 @@ def test_update_lanes_match_across_widths():
         "cartpole", "acgn2", num_envs=32, rollout_steps=128, critic_hidden=(64, 64), critic_minibatches=1
     )
     env = make_env("cartpole")
-    trainer = make_train(config, env)
+    spec, hp = LearnerSpec.from_config(config, env), HParams.from_config(config)
     steps, envs, obs_dim = config.rollout_steps, config.num_envs, env.obs_dim
 
     def batch(key):
@@ -86,9 +88,9 @@ def test_update_lanes_match_across_widths():
 
     def three_updates(key, traj):
         ep = EpisodeStats(jnp.ones(()), jnp.ones(()), jnp.ones((), jnp.int32))
-        state = trainer.init_learner(key)
+        state = learner.init(spec, hp, key)
         for _ in range(3):
-            state, _ = trainer.update(state, traj, ep)
+            state, _ = learner.update(spec, hp, state, traj, ep)
         return state.policy_params, state.critic_params
 
     wide = _lanes_of(three_updates, SEEDS, batch)

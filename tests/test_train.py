@@ -7,7 +7,6 @@ import json
 import subprocess
 import sys
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +15,10 @@ import pytest
 from experiments import train as cli
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
-from sottac_jax.run import NonFiniteError, run_experiment, seed_keys, seed_lanes
-from sottac_jax.train import make_train
+from sottac_jax import collectors, learner
+from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
+from sottac_jax.learner import HParams, LearnerSpec
+from sottac_jax.run import NonFiniteError, run_experiment, seed_lanes
 
 TINY = dict(
     num_envs=4,
@@ -31,26 +32,20 @@ TINY = dict(
 
 
 @functools.lru_cache(maxsize=None)
-def _jitted(config):
-    trainer = make_train(config, envs.make_env(config.env))
-    return (
-        jax.jit(jax.vmap(trainer.init)),
-        jax.jit(jax.vmap(trainer.train_chunk)),
-        jax.jit(jax.vmap(lambda s: trainer.evaluate(s, 4))),
-    )
+def _driver(config):
+    return JaxDriver(config, envs.make_env(config.env), LaneMesh())
 
 
 def _run_chunks(config, seeds, chunks=2):
-    """What the host loop does: ``jit(vmap(train_chunk))`` over ``seed_lanes(seeds)``."""
-    init, chunk, evaluate = _jitted(config)
-    lanes = seed_lanes(seeds)
-    state = init(seed_keys(lanes))
+    """What the host loop does: the driver's chunks over ``seed_lanes(seeds)``."""
+    driver = _driver(config)
+    state = driver.init(config_lanes(config, seed_lanes(seeds)))
     out = []
     for _ in range(chunks):
-        state, metrics = chunk(state)
+        state, metrics = driver.chunk(state)
         out.append(metrics)
     metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *out)
-    return state, metrics, evaluate(state)
+    return state.learner, metrics, driver.evaluate(state, 4)
 
 
 @pytest.mark.parametrize("method", ["acgn2", "npg"])
@@ -84,7 +79,7 @@ def test_same_config_twice_gives_identical_files(tmp_path):
         assert summary[key] > 0
     header = a.splitlines()[0].split(",")
     for column in ("seed", "iteration", "env_steps", "mean_return", "eval_return", "critic_loss", "grad_norm",
-                   "step_norm", "rejected", "cg_iterations", "cg_residual", "curvature"):
+                   "step_norm", "rejected", "solver_iterations", "solver_residual", "curvature"):
         assert column in header
 
 
@@ -94,16 +89,15 @@ def test_rollout_keeps_termination_and_truncation_apart():
     env = envs.GymnaxEnv.make("CartPole-v1")
     env = env.__class__(**{**env.__dict__, "params": env.params.replace(max_steps_in_episode=20),
                            "max_episode_steps": 20})
-    trainer = make_train(config, env)
-    state = trainer.init(jax.random.PRNGKey(0))
-    # Drive a rollout through one iteration and inspect the transitions it made.
-    rollout_state = state
+    spec, hp = LearnerSpec.from_config(config, env), HParams.from_config(config)
+    state = learner.init(spec, hp, jax.random.PRNGKey(0))
+    carry = collectors.scan_reset(spec, env, jax.random.PRNGKey(3))
     traj = []
-    carry = rollout_state.env
     key = jax.random.PRNGKey(1)
     for _ in range(45):
         key, k_act, k_env = jax.random.split(key, 3)
-        action = trainer.act(rollout_state, carry.obs, k_act)
+        noise = spec.policy(hp).noise(k_act, (config.num_envs,))
+        action = learner.act(spec, hp, state, carry.obs, noise)
         out = jax.vmap(env.step)(jax.random.split(k_env, config.num_envs), carry.state, action)
         traj.append((carry.obs, out))
         carry = carry._replace(state=out.state, obs=out.obs)
@@ -122,14 +116,13 @@ def test_rollout_keeps_termination_and_truncation_apart():
 def test_short_cartpole_run_learns():
     """60 k steps of ACGN2 take the uniform policy (return ~20) past 100."""
     config = default_config("cartpole", "acgn2", seeds=(42,), total_steps=60_000, eval_episodes=8)
-    trainer = make_train(config, envs.make_env("cartpole"))
-    state = jax.jit(jax.vmap(trainer.init))(seed_keys(config.seeds))
-    chunk = jax.jit(jax.vmap(trainer.train_chunk))
+    driver = JaxDriver(config, envs.make_env("cartpole"), LaneMesh())
+    state = driver.init(config_lanes(config, seed_lanes(config.seeds)))
     first = None
     for _ in range(config.num_chunks):
-        state, metrics = chunk(state)
+        state, metrics = driver.chunk(state)
         first = float(metrics.mean_return[0, 0]) if first is None else first
-    ev = jax.jit(jax.vmap(lambda s: trainer.evaluate(s, 16)))(state)
+    ev = driver.evaluate(state, 16)
     assert first < 50
     assert float(ev.stochastic_return[0]) > 100, ev
 
@@ -155,6 +148,9 @@ BAD_ARGS = [
     (["--actor-lr", "-1"], "actor_lr must be a positive"),
     (["--max-iters", "0"], "max_iters must be a positive integer"),
     (["--critic-minibatches", "3"], "must divide rollout_steps"),
+    (["--env", "gymnax:Nope-v0"], "unknown gymnax environment 'Nope-v0'"),
+    (["--env", "brax:nope"], "unknown brax environment 'nope'"),
+    (["--env", "gymnasium:Nope-v0"], "unknown gymnasium environment 'Nope-v0'"),
 ]
 
 
@@ -166,7 +162,7 @@ def test_cli_bad_input_exits_2_and_writes_nothing(argv, message, tmp_path, capsy
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert message in err
-    assert "Traceback" not in err
+    assert "Traceback" not in err and "usage:" not in err and "--help" in err
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
 
@@ -202,10 +198,31 @@ def test_cli_help_documents_every_hyperparameter(capsys):
 
 def test_chunk_does_not_recompile():
     config = default_config("cartpole", "acgn1", **TINY)
-    trainer = make_train(config, envs.make_env("cartpole"))
-    chunk = jax.jit(jax.vmap(chex.assert_max_traces(trainer.train_chunk, n=1)))
-    state = jax.jit(jax.vmap(trainer.init))(seed_keys([1, 2]))
+    driver = JaxDriver(config, envs.make_env("cartpole"), LaneMesh())
+    driver.compile(config_lanes(config, [1, 2]))
+    state = driver.init(config_lanes(config, [1, 2]))
     for _ in range(3):
-        state, _ = chunk(state)
-    assert int(state.iteration[0]) == 3 * config.iterations_per_chunk
-    assert jnp.all(state.env_steps == 3 * config.iterations_per_chunk * config.batch_size)
+        state, _ = driver.chunk(state)  # a compiled program: a new trace would raise
+    assert int(state.learner.iteration[0]) == 3 * config.iterations_per_chunk
+    assert jnp.all(state.learner.env_steps == 3 * config.iterations_per_chunk * config.batch_size)
+
+
+def test_cli_help_shows_the_defaults_of_the_env_and_method_given(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--env", "reacher", "--method", "npg", "--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text
+    assert "reacher/npg: 5.0" in text  # the tuned actor_lr of (reacher, npg)
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "cartpole/acgn2: 6.0" in capsys.readouterr().out
+
+
+def test_cli_says_when_the_budget_is_rounded_up(tmp_path, capsys):
+    argv = ["--quiet", "--seeds", "1", "2", "--total-steps", "5000", "--num-envs", "4", "--rollout-steps", "32",
+            "--iterations-per-chunk", "2", "--eval-episodes", "2", "--final-eval-episodes", "16",
+            "--out", str(tmp_path / "r")]
+    assert cli.main(argv) == 0
+    assert "rounded up to 5120" in capsys.readouterr().err
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["budget_steps"] == summary["env_steps_per_seed"] == 5120

@@ -12,6 +12,7 @@ environment of those libraries through the same adapters.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 
 from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv
@@ -103,9 +104,38 @@ def get_spec(name: str) -> EnvSpec:
     raise ValueError(f"unknown environment {name!r}; valid: {valid_names()}")
 
 
+def _registered(prefix: str) -> list[str]:
+    if prefix == "gymnax":
+        import gymnax
+
+        return list(gymnax.registered_envs)
+    if prefix == "brax":
+        from sottac_jax.envs.brax_env import _brax_names
+
+        return _brax_names()
+    from sottac_jax.envs.gymnasium_env import _gym
+
+    return list(_gym().envs.registration.registry)
+
+
+def check_env(name: str) -> EnvSpec:
+    """``get_spec(name)``, and for ``prefix:<id>`` also that the library registers the id
+    (importing it, building nothing); ``ValueError`` naming close matches otherwise."""
+    spec = get_spec(name)
+    prefix, sep, env_id = name.partition(":")
+    if sep and name not in ENVS:
+        known = _registered(prefix)
+        if env_id not in known:
+            close = difflib.get_close_matches(env_id, known, n=5, cutoff=0.5)
+            hint = f"; close matches: {', '.join(close)}" if close else ""
+            raise ValueError(f"unknown {prefix} environment {env_id!r}{hint} ({len(known)} registered in {prefix})")
+    return spec
+
+
 def make_env(name: str):
     """Build the environment ``name`` (see ``get_spec``)."""
     return get_spec(name).make()
 
 
-__all__ = ["ENVS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "get_spec", "make_env", "valid_names"]
+__all__ = ["ENVS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "get_spec", "make_env",
+           "valid_names"]

@@ -12,7 +12,10 @@ last observation.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
+import warnings
 from typing import Any
 
 import chex
@@ -22,8 +25,28 @@ import jax.numpy as jnp
 from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
 
 
+# Known start-up noise of our dependencies, not ours to show on every run: MJX's
+# optional Warp backend printing that it is not installed, and brax's notice
+# that its own pipelines are unmaintained (we use its MJX backend).
+_NOISE = ("Failed to import warp:", "Failed to import mujoco_warp:")
+warnings.filterwarnings(
+    "ignore", message="Brax System, piplines and environments are not actively being maintained", category=UserWarning
+)
+
+
+def _import_brax():
+    """``brax.envs``, imported without the lines of ``_NOISE`` (everything else is printed)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from brax import envs as brax_envs
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(_NOISE):
+            print(line)
+    return brax_envs
+
+
 def _brax_names() -> list[str]:
-    from brax import envs as brax_envs
+    brax_envs = _import_brax()
 
     return sorted(brax_envs._envs)  # the registry get_environment reads (brax 0.14)
 
@@ -64,7 +87,7 @@ class BraxEnv:
 
     @classmethod
     def make(cls, env_id: str, name: str | None = None, episode_length: int = 1000) -> "BraxEnv":
-        from brax import envs as brax_envs
+        brax_envs = _import_brax()
         from brax.envs.wrappers import training
 
         names = _brax_names()

@@ -1,0 +1,146 @@
+"""Sweeps: a lane is exactly a run, bad grids exit 2 before anything is written, devices."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import sweep as sweep_cli
+from sottac_jax.defaults import default_config
+from sottac_jax.run import run_experiment, run_sweep
+
+TINY = dict(num_envs=4, rollout_steps=32, iterations_per_chunk=2, total_steps=4 * 32 * 2 * 3, eval_episodes=4,
+            final_eval_episodes=16, critic_hidden=(16, 16), eval_every=2)
+
+
+def _rows(path, drop=()):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def test_each_lane_of_a_sweep_is_bit_for_bit_the_train_run(tmp_path):
+    """Points × seeds in one program; each point's rows equal a train run of that point."""
+    config = default_config("cartpole", "acgn2", seeds=(42, 100), **TINY)
+    grid = {"actor_lr": (3.0, 6.0), "damping": (-0.03, -0.3)}
+    summary = run_sweep(config, grid, tmp_path / "sweep", progress=False)
+    assert summary["lanes"] == 8 and summary["devices"] >= 1
+    rows = _rows(tmp_path / "sweep" / "metrics.csv")
+    assert len(rows) == 4 * 2 * config.num_iterations
+    for lr, damping in [(6.0, -0.03), (3.0, -0.3)]:
+        run_experiment(config.replace(actor_lr=lr, damping=damping), tmp_path / f"run{lr}", progress=False)
+        alone = _rows(tmp_path / f"run{lr}" / "metrics.csv")
+        mine = [{k: v for k, v in r.items() if not k.startswith("hp_")} for r in rows
+                if float(r["hp_actor_lr"]) == lr and float(r["hp_damping"]) == damping]
+        assert mine == alone
+        final = json.loads((tmp_path / f"run{lr}" / "summary.json").read_text())
+        entry = next(e for e in summary["points"] if e["actor_lr"] == lr and e["damping"] == damping)
+        assert entry["final_return_mean"] == pytest.approx(final["mean_final_return"], abs=0)
+    sweep_rows = _rows(tmp_path / "sweep" / "sweep.csv")
+    assert [(float(r["actor_lr"]), float(r["damping"])) for r in sweep_rows] == [
+        (3.0, -0.03), (3.0, -0.3), (6.0, -0.03), (6.0, -0.3)]
+    means = [e["final_return_mean"] for e in summary["points"]]
+    assert means == sorted(means, reverse=True)
+    assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 0
+
+
+def test_a_static_grid_runs_one_program_per_value(tmp_path):
+    config = default_config("cartpole", "vanilla", seeds=(1, 2), **TINY)
+    summary = run_sweep(config, {"critic_hidden": ((8,), (16, 16))}, tmp_path / "s", progress=False)
+    assert summary["static"] == ["critic_hidden"] and summary["traced"] == []
+    rows = _rows(tmp_path / "s" / "metrics.csv")
+    run_experiment(config.replace(critic_hidden=(8,)), tmp_path / "r", progress=False)
+    assert [{k: v for k, v in r.items() if k != "hp_critic_hidden"} for r in rows if r["hp_critic_hidden"] == "8"] \
+        == _rows(tmp_path / "r" / "metrics.csv")
+
+
+def test_a_diverging_point_is_marked_and_the_others_go_on(tmp_path):
+    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, **TINY)
+    summary = run_sweep(config, {"actor_lr": (1.0, 1e30)}, tmp_path / "s", progress=False)
+    by_lr = {e["actor_lr"]: e for e in summary["points"]}
+    assert by_lr[1e30]["status"] == "nonfinite" and by_lr[1e30]["final_return_mean"] is None
+    assert "non-finite" in by_lr[1e30]["errors"][0]
+    assert summary["points"][-1]["actor_lr"] == 1e30  # ranked last
+
+
+BAD_GRIDS = [
+    (["--grid", "nope=1,2"], "unknown hyperparameter 'nope'"),
+    (["--grid", "actor_lr="], "at least one value"),
+    (["--grid", "actor_lr=1,1"], "repeated"),
+    (["--grid", "damping=0.1,-0.1"], "λ < 0"),
+    (["--grid", "gamma=0.5,1.5"], "gamma must lie in"),
+    (["--grid", "actor_lr=1,2", "--actor-lr", "3"], "both as --grid and as a flag"),
+    (["--grid", "actor_lr=1", "--grid", "actor_lr=2"], "given twice"),
+    (["--grid", "actor_lr=abc"], "not a valid float"),
+    (["--grid", "env=cartpole"], "unknown hyperparameter 'env'"),
+    ([], "at least one --grid"),
+    (["--grid", "actor_lr=1", "--env", "gymnax:Nope-v0"], "unknown gymnax environment"),
+    (["--grid", "actor_lr=1", "--method", "newton"], "valid methods"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_GRIDS)
+def test_bad_grids_exit_2_and_write_nothing(argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        sweep_cli.main(argv + ["--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "--help" in err
+    assert "usage:" not in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+TWO_DEVICES = r"""
+import sys, json
+import sottac_jax, jax
+assert jax.device_count() == 2, jax.devices()
+from sottac_jax.defaults import default_config
+from sottac_jax.run import run_sweep
+kw = json.loads(sys.argv[2])
+kw["critic_hidden"] = tuple(kw["critic_hidden"])
+config = default_config("cartpole", "acgn2", seeds=(42, 100, 7), **kw)
+s = run_sweep(config, {"actor_lr": (3.0, 6.0)}, sys.argv[1], progress=False)
+print(json.dumps({"devices": s["devices"], "lanes": s["lanes"]}))
+"""
+
+
+def test_lanes_over_two_devices(tmp_path):
+    """Six lanes (two points x three seeds) over a 2-device CPU mesh, three per device.
+
+    Measured: not bit-identical to one device (the first critic loss differs in
+    its last bits, 1e-8 relative, and runs drift from there), so this checks
+    the layout and the first iteration's values to float32 rounding.
+    """
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(tmp_path / "two"), json.dumps(TINY)],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"devices": 2, "lanes": 6}
+    config = default_config("cartpole", "acgn2", seeds=(42, 100, 7), **TINY)
+    one = run_sweep(config, {"actor_lr": (3.0, 6.0)}, tmp_path / "one", progress=False)
+    assert one["devices"] == 1
+    two_rows, one_rows = _rows(tmp_path / "two" / "metrics.csv"), _rows(tmp_path / "one" / "metrics.csv")
+    assert len(two_rows) == len(one_rows) == 6 * config.num_iterations
+    for a, b in zip(two_rows, one_rows):
+        assert (a["seed"], a["iteration"], a["hp_actor_lr"]) == (b["seed"], b["iteration"], b["hp_actor_lr"])
+        if a["iteration"] == "0":
+            for column in ("critic_loss", "grad_norm", "step_norm", "mean_return"):
+                np.testing.assert_allclose(float(a[column]), float(b[column]), rtol=1e-5)
+
+
+def test_xla_flags_of_the_user_are_kept():
+    code = "import os, sottac_jax; print(os.environ['XLA_FLAGS'])"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=3"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout.split()
+    assert "--xla_force_host_platform_device_count=3" in out
+    from sottac_jax import xla_cpu
+
+    if xla_cpu.IN_EFFECT:
+        assert xla_cpu.FLAG in out
+    np.testing.assert_equal(len(out), 1 + int(xla_cpu.IN_EFFECT))
