@@ -278,3 +278,11 @@ def test_run_experiment_end_to_end(tmp_path, monkeypatch):
     assert summary["status"] == "ok" and summary["env_steps_per_seed"] == 64
     assert np.isfinite(summary["mean_final_return"])
     assert (tmp_path / "run" / "metrics.csv").exists()
+
+
+def test_worker_processes_import_no_jax(short_lander):
+    vec = HostVectorEnv(short_lander, 2, num_workers=2)
+    try:
+        assert vec._call("jax_loaded", [(), ()]) == [False, False]
+    finally:
+        vec.close()
