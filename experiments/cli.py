@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import sys
 import typing
+from pathlib import Path
 
 from sottac_jax import envs
 from sottac_jax.config import TrainConfig
 from sottac_jax.defaults import default_config
 from sottac_jax.methods import METHODS
+from sottac_jax.run import RunOptions
 
 SPECIAL = {"env", "method", "seeds", "total_steps"}
 
@@ -52,15 +55,24 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
     shown = tuned or dataclasses.asdict(TrainConfig())
     where = f"{env}/{method}" if tuned else "TrainConfig"
     parser = Parser(prog=prog, description=description)
-    parser.add_argument("--env", default=TrainConfig.env, help=f"environment (default {TrainConfig.env}): "
+    # env, method and seeds default to None so that --resume can tell a given flag from a default.
+    parser.add_argument("--env", default=None, help=f"environment (default {TrainConfig.env}): "
                         f"{envs.valid_names()}")
-    parser.add_argument("--method", default=TrainConfig.method,
+    parser.add_argument("--method", default=None,
                         help=f"actor-step rule (default {TrainConfig.method}): {', '.join(METHODS)}")
-    parser.add_argument("--seeds", type=int, nargs="+", default=list(TrainConfig.seeds),
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help=f"run seeds, distinct (default {' '.join(map(str, TrainConfig.seeds))})")
     parser.add_argument("--total-steps", type=int, default=None,
-                        help=f"environment steps per seed, rounded up to whole chunks ({where}: {shown['total_steps']})")
+                        help=f"environment steps per seed, rounded up to whole chunks ({where}: {shown['total_steps']}); "
+                             "with --resume, a larger value extends the run")
     parser.add_argument("--out", default=None, help="output folder, created by the run (default: a new runs/<...>)")
+    parser.add_argument("--resume", default=None, metavar="DIR",
+                        help="continue the run in DIR from its last checkpoint, to its budget (or --total-steps)")
+    parser.add_argument("--checkpoint-every", type=float, default=RunOptions.checkpoint_every, metavar="SECONDS",
+                        help=f"seconds of wall time between checkpoints, 0 for none but the last "
+                             f"(default {RunOptions.checkpoint_every:g}); SIGINT/SIGTERM always save one")
+    parser.add_argument("--keep-checkpoints", type=int, default=RunOptions.keep_checkpoints, metavar="N",
+                        help=f"checkpoints kept (default {RunOptions.keep_checkpoints})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     hints = typing.get_type_hints(TrainConfig)
     group = parser.add_argument_group(
@@ -97,13 +109,81 @@ def given_overrides(args: argparse.Namespace) -> dict:
 
 def config_from_args(args: argparse.Namespace, **extra) -> TrainConfig:
     """Tuned defaults for (env, method), then every flag that was given; ``ValueError`` if invalid."""
-    if args.method not in METHODS:
-        raise ValueError(f"unknown method {args.method!r}; valid methods: {', '.join(METHODS)}")
-    envs.check_env(args.env)
-    overrides = {"seeds": tuple(args.seeds), **given_overrides(args), **extra}
+    env = TrainConfig.env if args.env is None else args.env
+    method = TrainConfig.method if args.method is None else args.method
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    envs.check_env(env)
+    seeds = TrainConfig.seeds if args.seeds is None else args.seeds
+    overrides = {"seeds": tuple(seeds), **given_overrides(args), **extra}
     if args.total_steps is not None:
         overrides["total_steps"] = args.total_steps
-    return default_config(args.env, args.method, **overrides).validate()
+    return default_config(env, method, **overrides).validate()
+
+
+def run_options(args: argparse.Namespace) -> RunOptions:
+    return RunOptions(checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints).validate()
+
+
+def resumed_config(args: argparse.Namespace, grid: dict | None = None) -> tuple[TrainConfig, dict]:
+    """The saved config and grid of ``--resume DIR``, with a larger ``--total-steps`` if given.
+
+    ``ValueError`` when ``--out`` is also given, or a flag given with
+    ``--resume`` differs from the saved run's value (a resumed run keeps its
+    configuration; the error names each such flag).
+    """
+    from sottac_jax.run import load_run
+
+    if args.out is not None:
+        raise ValueError("give --resume DIR or --out DIR, not both: a resumed run writes into its own folder")
+    saved, saved_grid = load_run(args.resume)
+    given = {"env": args.env, "method": args.method, "seeds": None if args.seeds is None else tuple(args.seeds),
+             **given_overrides(args)}
+    diff = [(name, value) for name, value in given.items() if value is not None and getattr(saved, name) != value]
+    if grid is not None and grid != saved_grid:
+        diff.append(("grid", grid))
+    if diff:
+        said = ", ".join(f"{flag(n) if n != 'grid' else '--grid'} {_show(v)} (the run has "
+                         f"{_show(getattr(saved, n) if n != 'grid' else saved_grid)})" for n, v in diff)
+        raise ValueError(f"--resume keeps the run's configuration; these flags would change it: {said}")
+    config = saved if args.total_steps is None else saved.replace(total_steps=args.total_steps)
+    return config.validate(), saved_grid
+
+
+def _show(value) -> str:
+    if isinstance(value, (tuple, list)):
+        return " ".join(map(str, value))
+    return str(value)
+
+
+def default_out_dir(config: TrainConfig, prefix: str = "") -> Path:
+    """A new ``runs/<prefix><env>-<method>-<time>`` folder name."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    safe_env = config.env.replace(":", "_").replace("/", "_")
+    path = Path("runs") / f"{prefix}{safe_env}-{config.method}-{stamp}"
+    n = 1
+    while path.exists():
+        n += 1
+        path = Path("runs") / f"{prefix}{safe_env}-{config.method}-{stamp}-{n}"
+    return path
+
+
+def run_or_exit(prog: str, out: Path, start) -> tuple[int, dict | None]:
+    """``start()`` (a run), with a stop by signal said as how to continue: ``(exit status, summary)``."""
+    from sottac_jax.interrupts import RunInterrupted
+    from sottac_jax.run import NonFiniteError
+
+    try:
+        return 0, start()
+    except RunInterrupted as err:
+        print(f"{err}\ncontinue with: {prog} --resume {err.out_dir}", file=sys.stderr)
+        return err.exit_code, None
+    except KeyboardInterrupt:
+        print(f"stopped at once; continue from the last checkpoint with: {prog} --resume {out}", file=sys.stderr)
+        return 130, None
+    except NonFiniteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3, None
 
 
 def note_rounding(config: TrainConfig):

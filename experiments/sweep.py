@@ -12,12 +12,12 @@ one ``jit(vmap(...))`` program; a grid over a static one (network widths,
 Writes ``config.json``, ``metrics.csv`` (train's columns and one per swept
 name), ``timing.csv``, ``sweep.csv`` (a row per point), ``summary.json``
 (points ranked by mean final return) and ``sweep.png``. Bad input exits 2
-before anything is compiled or written.
+before anything is compiled or written. ``--resume DIR`` continues a
+stopped sweep (see ``experiments.train``).
 """
 
 from __future__ import annotations
 
-import datetime
 import sys
 import typing
 from pathlib import Path
@@ -26,8 +26,11 @@ from experiments import cli
 from sottac_jax.config import TrainConfig
 
 
+PROG = "python -m experiments.sweep"
+
+
 def build_parser(argv=None):
-    parser = cli.build_parser("python -m experiments.sweep", __doc__.split("\n\n")[0], argv)
+    parser = cli.build_parser(PROG, __doc__.split("\n\n")[0], argv)
     parser.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...",
                         help="a swept hyperparameter and its values (repeat for a product grid); "
                              "tuple fields take values separated by '/' (critic_hidden=16/16,64/64)")
@@ -72,37 +75,36 @@ def parse_grid(specs: list[str]) -> dict[str, tuple]:
     return grid
 
 
-def default_out_dir(config: TrainConfig) -> Path:
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    safe_env = config.env.replace(":", "_").replace("/", "_")
-    return Path("runs") / f"sweep-{safe_env}-{config.method}-{stamp}"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    try:
-        grid = parse_grid(args.grid)
-        given = set(cli.given_overrides(args))
-        if args.total_steps is not None:
-            given.add("total_steps")
-        both = sorted(given & set(grid))
-        if both:
-            raise ValueError(f"{', '.join(both)} given both as --grid and as a flag; give it once")
-        config = cli.config_from_args(args)
-        from sottac_jax.sweep import validate_grid
+    from sottac_jax import run, run_folder
+    from sottac_jax.sweep import validate_grid
 
-        grid = validate_grid(config, grid)
-        out = Path(args.out) if args.out else default_out_dir(config)
-        if out.exists():
-            raise ValueError(f"output folder {out} already exists; choose a new --out")
+    try:
+        options = cli.run_options(args)
+        if args.resume:
+            config, grid = cli.resumed_config(args, parse_grid(args.grid) if args.grid else None)
+            out = Path(args.resume)
+        else:
+            grid = parse_grid(args.grid)
+            given = set(cli.given_overrides(args))
+            if args.total_steps is not None:
+                given.add("total_steps")
+            both = sorted(given & set(grid))
+            if both:
+                raise ValueError(f"{', '.join(both)} given both as --grid and as a flag; give it once")
+            config = cli.config_from_args(args)
+            grid = validate_grid(config, grid)
+            out = Path(args.out) if args.out else cli.default_out_dir(config, prefix="sweep-")
+            run_folder.check_new_out(out, PROG)
+        cli.note_rounding(config)
+        start = run.prepare(config, grid, out, progress=not args.quiet, options=options, resume=bool(args.resume))
     except ValueError as err:
         parser.error(str(err))
-
-    from sottac_jax.run import run_sweep
-
-    cli.note_rounding(config)
-    summary = run_sweep(config, grid, out, progress=not args.quiet)
+    code, summary = cli.run_or_exit(PROG, out, start)
+    if summary is None:
+        return code
     print(f"wrote {out}: {len(summary['points'])} points x {len(config.seeds)} seeds = {summary['lanes']} lanes "
           f"on {summary['devices']} device(s)")
     for e in summary["points"]:

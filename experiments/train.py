@@ -2,62 +2,53 @@
 
     python -m experiments.train                      # ACGN2 on CartPole, the paper's five seeds
     python -m experiments.train --env cartpole --method npg --total-steps 200000 --out runs/npg
+    python -m experiments.train --resume runs/npg    # continue a stopped run where it stopped
 
 Every hyperparameter of ``sottac_jax.config.TrainConfig`` is a flag; its
 default is the tuned value for the chosen ``--env`` and ``--method``
 (``sottac_jax.defaults``). Bad input exits with status 2 before anything is
 compiled or written; a run whose parameters become non-finite exits with
-status 3 and leaves its files marked ``"status": "nonfinite"``.
+status 3 and leaves its files marked ``"status": "nonfinite"``. The run
+folder exists from the start (``summary.json``'s ``status`` says where it
+is, ``metrics.csv`` grows as it goes); SIGINT or SIGTERM stops it after
+the chunk with a checkpoint and exits 130 or 143, saying how to continue.
 """
 
 from __future__ import annotations
 
-import datetime
 import sys
 from pathlib import Path
 
 from experiments import cli
-from sottac_jax.config import TrainConfig
+
+PROG = "python -m experiments.train"
 
 
 def build_parser(argv=None):
-    return cli.build_parser("python -m experiments.train", __doc__.split("\n\n")[0], argv)
-
-
-def config_from_args(args) -> TrainConfig:
-    return cli.config_from_args(args)
-
-
-def default_out_dir(config: TrainConfig) -> Path:
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    safe_env = config.env.replace(":", "_").replace("/", "_")
-    path = Path("runs") / f"{safe_env}-{config.method}-{stamp}"
-    n = 1
-    while path.exists():
-        n += 1
-        path = Path("runs") / f"{safe_env}-{config.method}-{stamp}-{n}"
-    return path
+    return cli.build_parser(PROG, __doc__.split("\n\n")[0], argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
+    from sottac_jax import run, run_folder
+
     try:
-        config = config_from_args(args)
-        out = Path(args.out) if args.out else default_out_dir(config)
-        if out.exists():
-            raise ValueError(f"output folder {out} already exists; choose a new --out")
+        options = cli.run_options(args)
+        if args.resume:
+            config, _ = cli.resumed_config(args)
+            out = Path(args.resume)
+        else:
+            config = cli.config_from_args(args)
+            out = Path(args.out) if args.out else cli.default_out_dir(config)
+            run_folder.check_new_out(out, PROG)
+        cli.note_rounding(config)
+        start = run.prepare(config, {}, out, progress=not args.quiet, options=options, resume=bool(args.resume))
     except ValueError as err:
         parser.error(str(err))
-
-    from sottac_jax.run import NonFiniteError, run_experiment
-
-    cli.note_rounding(config)
-    try:
-        summary = run_experiment(config, out, progress=not args.quiet)
-    except NonFiniteError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 3
+    code, summary = cli.run_or_exit(PROG, out, start)
+    if summary is None:
+        return code
     print(f"wrote {out}")
     for s in summary["seeds"]:
         print(

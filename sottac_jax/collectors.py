@@ -220,11 +220,13 @@ class HostCollector:
             it, t = sds((lanes,), jnp.int32), sds((), jnp.int32)
             self._eval_act[e] = self._eval_fn(e).lower(hparams, view, key, it, t, obs_e).compile()
 
-    def reset(self, identity: np.ndarray, collector_keys: np.ndarray):
-        """Seed and reset every lane's training envs from its raw key (``collector_keys [L, 2]``)."""
+    def reset(self, identity: np.ndarray, collector_keys: np.ndarray, iteration: int | None = None):
+        """Seed and reset every lane's training envs from its raw key (``collector_keys [L, 2]``),
+        and the iteration when a resumed run restarts them there."""
         self._set_lanes(identity)
         n = self.spec.num_envs
-        seeds = [x for k in np.asarray(collector_keys)[self._unique] for x in env_seeds(k, n, TRAIN_STREAM)]
+        stream = (TRAIN_STREAM,) if iteration is None else (TRAIN_STREAM, iteration)
+        seeds = [x for k in np.asarray(collector_keys)[self._unique] for x in env_seeds(k, n, *stream)]
         u = len(self._unique)
         self._obs = self._vec.reset(seeds).reshape(u, n, -1)
         self._episodes = EpisodeCarry(np.zeros((u, n), np.float64), np.zeros((u, n), np.int32))

@@ -140,7 +140,7 @@ class JaxDriver:
         # Lanes initialise one after another (lax.map, not vmap): on jaxlib 0.10 the
         # orthogonal initialisers' batched QRs run side by side and can deadlock
         # XLA:CPU's intra-op thread pool (every worker waits in ParallelBatchMap).
-        self._init = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
+        self._init = self._init_fn = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
         self._chunk = self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0)
         self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
         self._eval = {}
@@ -163,6 +163,14 @@ class JaxDriver:
 
     def init(self, lanes: Lanes) -> RunState:
         return self._init(lanes.hparams, lanes.keys)
+
+    def state_shapes(self, lanes: Lanes) -> RunState:
+        """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s (what a checkpoint holds)."""
+        return jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+
+    def restore(self, lanes: Lanes, state: RunState) -> RunState:
+        """A saved ``RunState`` (host arrays) back on the lanes' devices, to continue exactly."""
+        return jax.device_put(state, self.mesh.lane)
 
     def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
         return self._chunk(state)
@@ -202,7 +210,7 @@ class HostDriver:
             hp, key = args
             return learner.init(spec, hp, key)
 
-        self._init = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
+        self._init = self._init_fn = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
         self._begin = self.mesh.jit(jax.vmap(begin_rollout), (True,))
         self._update = self.mesh.jit(
             jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True), donate_argnums=1
@@ -231,6 +239,26 @@ class HostDriver:
         # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
         self.collector.reset(self._identity, np.asarray(lanes.keys))
         return RunState(learner=state, env=None, hparams=jax.device_put(lanes.hparams, self.mesh.lane))
+
+    def state_shapes(self, lanes: Lanes) -> RunState:
+        """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners and
+        hyperparameters (a gymnasium env cannot be saved)."""
+        learner_shapes = jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+        hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
+        return RunState(learner=learner_shapes, env=None, hparams=hp)
+
+    def restore(self, lanes: Lanes, state: RunState) -> RunState:
+        """A saved ``RunState``'s learners back on the devices, with fresh training envs.
+
+        The envs cannot be saved, so they are reset, seeded from the lane key
+        and the iteration reached (``env_seeds(key, n, TRAIN_STREAM, iteration)``):
+        the learners continue exactly, the episodes in progress are lost.
+        """
+        ls = jax.device_put(state.learner, self.mesh.lane)
+        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
+        self.collector.reset(self._identity, np.asarray(lanes.keys), iteration=iteration)
+        return RunState(learner=ls, env=None, hparams=jax.device_put(lanes.hparams, self.mesh.lane))
 
     def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
         """One batch of every lane: ``(state with its keys advanced, Transition [L, T, N, ...], EpisodeStats [L])``."""

@@ -1,4 +1,4 @@
-"""The host loop: lanes = hyperparameter points × seeds, chunks, evaluation, files.
+"""The host loop: lanes = hyperparameter points × seeds, chunks, evaluation, files, checkpoints.
 
 ``run_sweep(config, grid, out_dir)`` runs every point of the product
 ``grid`` (hyperparameter name -> values) for every seed of ``config``; the
@@ -7,23 +7,26 @@ lanes of one program, a grid over a static one runs one program per static
 value, inside the same call. ``run_experiment(config, out_dir)`` is a sweep
 of one point and writes ``python -m experiments.train``'s files.
 
-Between chunks the host evaluates, reports progress and checks that the
-parameters are finite. Files are written into a temporary folder beside
-``out_dir`` and renamed into place at the end, so an interrupted run leaves
-nothing half-written; a run that diverges leaves its files with a ``status``
-that says so.
+Between chunks the host evaluates, reports progress, checks that the
+parameters are finite, appends the chunk's rows to ``metrics.csv`` and
+saves a checkpoint when one is due (``RunOptions``). The folder exists from
+the start with ``summary.json``'s ``status`` saying where the run is
+(``sottac_jax.run_folder``). SIGINT or SIGTERM stops the run after the
+chunk with a checkpoint (``RunInterrupted``); ``resume=True`` continues it
+from its newest loadable checkpoint to exactly the files an uninterrupted
+run writes (timings aside) for the envs stepped inside JAX. Host-stepped
+envs (gymnasium) cannot be saved: a resumed run restarts them
+(``HostDriver.restore``), so its numbers differ from the resume on.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
+import datetime
 import itertools
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -31,10 +34,11 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from sottac_jax import envs
+from sottac_jax import envs, run_folder
 from sottac_jax.config import TrainConfig
 from sottac_jax.drivers import LaneMesh, Lanes, make_driver, seed_keys
 from sottac_jax.episodes import EvalMetrics
+from sottac_jax.interrupts import RunInterrupted, StopRequest
 from sottac_jax.learner import TRACED, HParams, IterationMetrics, stack_hparams
 
 # The metrics.csv columns, from the metrics types (``finite`` is a check, not a column).
@@ -45,10 +49,37 @@ TIMING_COLUMNS = ("chunk", "env_steps", "chunk_s", "eval_s", "wall_s")
 # A sweep's metrics.csv names each swept hyperparameter's column with this prefix
 # (``hp_actor_lr``), apart from the metrics (``actor_lr`` is the schedule's value).
 HP_PREFIX = "hp_"
+# summary.json keys that differ between runs of the same config on the same machine.
+VOLATILE_SUMMARY_KEYS = ("compile_s", "wall_s", "train_s", "env_steps_per_s", "train_env_steps_per_s",
+                         "started", "resumes")
+LOOP_VERSION = 1
 
 
 class NonFiniteError(RuntimeError):
     """Parameters of some lane became non-finite."""
+
+
+class ResumeError(ValueError):
+    """A run folder cannot be continued as asked (said before anything is compiled)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """How a run keeps itself; none of it changes the run's numbers.
+
+    ``checkpoint_every``: seconds of wall time between checkpoints (0: only
+    at the end and on a signal); ``keep_checkpoints``: how many are kept.
+    """
+
+    checkpoint_every: float = 60.0
+    keep_checkpoints: int = 2
+
+    def validate(self) -> "RunOptions":
+        if not (math.isfinite(self.checkpoint_every) and self.checkpoint_every >= 0):
+            raise ValueError(f"checkpoint_every must be >= 0 seconds (0 disables), got {self.checkpoint_every}")
+        if not (isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1):
+            raise ValueError(f"keep_checkpoints must be a positive integer, got {self.keep_checkpoints}")
+        return self
 
 
 def seed_lanes(seeds) -> list[int]:
@@ -87,27 +118,49 @@ def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float | Non
     return int(np.asarray(steps)[hit[0]]) if hit.size else None
 
 
-def _fmt(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, (bool, np.bool_)):
-        return str(int(value))
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, str):
-        return value
-    if isinstance(value, (tuple, list)):  # network widths, as --grid takes them
-        return "/".join(str(int(v)) for v in value)
-    return repr(float(value))
+def _new_group_record(lanes: int) -> dict:
+    return {"chunk": 0, "done": False, "alive": [True] * lanes, "failures": [], "final": [],
+            "compile_s": 0.0, "train_s": 0.0, "wall_s": 0.0}
 
 
 @dataclasses.dataclass
 class _Log:
-    """Host-side accumulation of per-lane, per-iteration metrics."""
+    """Host-side state of the loop: the metrics rows so far and where each program is.
+
+    ``groups[g]`` records program ``g``: chunks done, lanes alive,
+    ``failures`` as ``[point, seed, message]``, ``final`` as ``[point, seed,
+    sampled, greedy]``. All of it is JSON and goes into every checkpoint, so a
+    resumed run continues its files exactly.
+    """
 
     rows: list = dataclasses.field(default_factory=list)
     timing: list = dataclasses.field(default_factory=list)
     env_steps: int = 0  # summed over the lanes that ran
+    groups: list = dataclasses.field(default_factory=list)
+    resumes: list = dataclasses.field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"version": LOOP_VERSION, **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_json(cls, loop: dict) -> "_Log":
+        if loop.get("version") != LOOP_VERSION:
+            raise ResumeError(f"checkpoint loop state version {loop.get('version')}, this code reads {LOOP_VERSION}")
+        return cls(**{f.name: loop[f.name] for f in dataclasses.fields(cls)})
+
+    @property
+    def chunks_done(self) -> int:
+        return sum(g["chunk"] for g in self.groups)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.groups) and all(g["done"] for g in self.groups)
+
+    def final(self) -> dict:
+        return {(p, s): (a, b) for g in self.groups for p, s, a, b in g["final"]}
+
+    def failures(self) -> dict:
+        return {(p, s): m for g in self.groups for p, s, m in g["failures"]}
 
 
 def _rows(seed: int, chunk: int, k: int, lane: int, metrics: IterationMetrics, ev: EvalMetrics | None,
@@ -196,168 +249,413 @@ def _groups(points: list[Point]) -> list[_Group]:
     return list(groups.values())
 
 
-def _run_group(group: _Group, points: list[Point], seeds: list[int], mesh: LaneMesh, log: _Log,
-               stop_on_nonfinite: bool, bar, progress_fn, swept: list[str]):
-    """Run one group's lanes to the budget; returns ``(final, failures, compile_s, train_s)``.
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
-    ``final[(point, seed)] = (sampled, greedy)``; ``failures[(point, seed)]`` says where
-    a lane became non-finite.
+
+@dataclasses.dataclass
+class _Run:
+    """One call of ``run_sweep``: what its programs share, and the folder they write."""
+
+    config: TrainConfig
+    grid: dict
+    points: list[Point]
+    groups: list[_Group]
+    out_dir: Path
+    mesh: LaneMesh
+    options: RunOptions
+    log: _Log
+    started: str
+    checkpointer: Any = None
+    metrics: run_folder.MetricsStream | None = None
+    stop: StopRequest | None = None
+    bar: Any = None
+    progress_fn: Callable | None = None
+    last_save: float = dataclasses.field(default_factory=time.perf_counter)
+    last_step: int | None = None
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.config.seeds)
+
+    @property
+    def swept(self) -> list[str]:
+        return list(self.grid)
+
+    def lane_ids(self, g: int) -> list[tuple[int, int]]:
+        return [(p, s) for p in self.groups[g].points for s in self.seeds]
+
+    def lanes(self, g: int) -> Lanes:
+        ids = self.lane_ids(g)
+        hp = stack_hparams([HParams.from_config(self.points[p].config) for p, _ in ids])
+        return Lanes(seed_keys([s for _, s in ids]), hp).pad(self.mesh.width(len(ids)))
+
+    def current_group(self) -> int:
+        """The first program not done (the last one once all are)."""
+        return next((g for g, rec in enumerate(self.log.groups) if not rec["done"]), len(self.groups) - 1)
+
+    def state_shapes(self, loop: dict):
+        """The saved state's tree for a checkpoint's loop state (``Checkpointer.latest``)."""
+        log = _Log.from_json(loop)
+        if len(log.groups) != len(self.groups) or any(
+            len(rec["alive"]) != len(self.lane_ids(g)) for g, rec in enumerate(log.groups)
+        ):
+            raise ResumeError("the checkpoint's programs and lanes are not this run's")
+        g = next((i for i, rec in enumerate(log.groups) if not rec["done"]), len(self.groups) - 1)
+        driver = make_driver(self.groups[g].config, self.mesh)
+        try:
+            return driver.state_shapes(self.lanes(g))
+        finally:
+            driver.close()
+
+    def write_status(self, status: str, error: str | None = None):
+        run_folder.write_json(self.out_dir / "summary.json", {
+            "status": status,
+            "error": error,
+            "env": self.config.env,
+            "method": self.config.method,
+            "chunks_done": self.log.chunks_done,
+            "chunks_total": sum(grp.config.num_chunks for grp in self.groups),
+            "last_checkpoint": self.last_step,
+            "started": self.started,
+            "resumes": self.log.resumes,
+            "provenance": _provenance(self.mesh),
+        })
+
+    def save(self, state):
+        step = self.log.chunks_done
+        self.checkpointer.save(step, state, self.log.to_json())
+        self.last_save, self.last_step = time.perf_counter(), step
+
+    def after_chunk(self, state):
+        """A checkpoint when one is due or a signal came; then stop on the signal."""
+        every = self.options.checkpoint_every
+        due = every > 0 and time.perf_counter() - self.last_save >= every
+        if due or self.stop.signum is not None:
+            self.save(state)
+        if self.stop.signum is not None:
+            self.write_status("interrupted")
+            raise RunInterrupted(self.stop.signum, self.out_dir, self.last_step)
+
+
+def _provenance(mesh: LaneMesh) -> dict:
+    from sottac_jax.provenance import provenance
+
+    return provenance(mesh.devices)
+
+
+def _run_group(run: _Run, g: int, restored):
+    """Run program ``g``'s lanes from where its record stands to the budget; its last state.
+
+    ``restored`` is the program's saved ``RunState`` (host arrays) when the
+    run resumes inside it, else ``None``. The record ``run.log.groups[g]``
+    is brought up to date after every chunk, before any checkpoint.
     """
-    config = group.config
-    lane_ids = [(p, s) for p in group.points for s in seeds]
+    config, rec, log = run.groups[g].config, run.log.groups[g], run.log
+    lane_ids = run.lane_ids(g)
     n_real = len(lane_ids)
-    hp = stack_hparams([HParams.from_config(points[p].config) for p, _ in lane_ids])
-    lanes = Lanes(seed_keys([s for _, s in lane_ids]), hp).pad(mesh.width(n_real))
-    driver = make_driver(config, mesh)
+    lanes = run.lanes(g)
+    k = config.iterations_per_chunk
+    stop_on_nonfinite = not run.swept
+    extras = [{HP_PREFIX + name: run.points[p].values[name] for name in run.swept} for p, _ in lane_ids]
+    driver = make_driver(config, run.mesh)
     try:
-        compile_s = driver.compile(lanes)
-        start = time.perf_counter()
-        state = driver.init(lanes)
-        k = config.iterations_per_chunk
-        failures: dict[tuple, str] = {}
-        alive = np.ones((n_real,), bool)
-        extras = [{HP_PREFIX + name: points[p].values[name] for name in swept} for p, _ in lane_ids]
-        train_s = 0.0
+        rec["compile_s"] += driver.compile(lanes)
+        start = time.perf_counter() - rec["wall_s"]
+        state = driver.init(lanes) if restored is None else driver.restore(lanes, restored)
+        alive = np.asarray(rec["alive"], bool)
         last_ev = None
-        for chunk in range(config.num_chunks):
+        stopped = False
+        for chunk in range(rec["chunk"], config.num_chunks):
             t0 = time.perf_counter()
             state, metrics = driver.chunk(state)
             metrics = jax.tree.map(lambda x: np.asarray(x)[:n_real], metrics)
             t1 = time.perf_counter()
-            train_s += t1 - t0
+            rec["train_s"] += t1 - t0
+            rows = []
             bad = ~metrics.finite & alive[:, None]
             newly = np.flatnonzero(bad.any(axis=1))
             for lane in newly:
                 j = int(np.flatnonzero(bad[lane])[0])
                 p, s = lane_ids[lane]
-                failures[(p, s)] = f"parameters became non-finite: seed {s}, iteration {chunk * k + j}"
-                log.rows.extend(_rows(s, chunk, k, lane, metrics, None, upto=j + 1, extra=extras[lane]))
+                rec["failures"].append([p, s, f"parameters became non-finite: seed {s}, iteration {chunk * k + j}"])
+                rows += _rows(s, chunk, k, lane, metrics, None, upto=j + 1, extra=extras[lane])
             alive[newly] = False
-            if newly.size and (stop_on_nonfinite or not alive.any()):
+            stopped = bool(newly.size) and (stop_on_nonfinite or not alive.any())
+            if stopped:
                 for lane in np.flatnonzero(alive):
-                    log.rows.extend(_rows(lane_ids[lane][1], chunk, k, lane, metrics, None, extra=extras[lane]))
+                    rows += _rows(lane_ids[lane][1], chunk, k, lane, metrics, None, extra=extras[lane])
+            else:
+                ev = None
+                if (chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1:
+                    ev = jax.tree.map(lambda x: np.asarray(x)[:n_real],
+                                      driver.evaluate(state, config.eval_episodes))
+                    last_ev = ev
+                t2 = time.perf_counter()
+                log.env_steps += int(alive.sum()) * config.batch_size * k
+                for lane in np.flatnonzero(alive):
+                    rows += _rows(lane_ids[lane][1], chunk, k, lane, metrics, ev, extra=extras[lane])
+                log.timing.append({"chunk": chunk, "env_steps": int(metrics.env_steps[0, -1]), "chunk_s": t1 - t0,
+                                   "eval_s": t2 - t1, "wall_s": t2 - start})
+            log.rows += rows
+            run.metrics.append(rows)
+            rec["chunk"], rec["alive"], rec["wall_s"] = chunk + 1, alive.tolist(), time.perf_counter() - start
+            _report(run, config, n_real, k, metrics, alive, last_ev)
+            if stopped:
                 break
-            ev = None
-            if (chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1:
-                ev = jax.tree.map(lambda x: np.asarray(x)[:n_real], driver.evaluate(state, config.eval_episodes))
-                last_ev = ev
-            t2 = time.perf_counter()
-            log.env_steps += int(alive.sum()) * config.batch_size * k
-            for lane in np.flatnonzero(alive):
-                log.rows.extend(_rows(lane_ids[lane][1], chunk, k, lane, metrics, ev, extra=extras[lane]))
-            steps_now = int(metrics.env_steps[0, -1])
-            log.timing.append({"chunk": chunk, "env_steps": steps_now, "chunk_s": t1 - t0, "eval_s": t2 - t1,
-                               "wall_s": t2 - start})
-            if bar is not None:
-                bar.update(n_real * config.batch_size * k)
-                post = {"return": f"{metrics.mean_return[alive, -1].mean():.1f}"}
-                if last_ev is not None:
-                    post["eval"] = f"{last_ev.stochastic_return[alive].mean():.1f}"
-                bar.set_postfix(post)
-            if progress_fn is not None:
-                progress_fn(steps_now, {"train/mean_return": metrics.mean_return[:, -1]})
-        final = {}
-        if alive.any() and not (failures and stop_on_nonfinite):
+            run.after_chunk(state)
+        if not stopped and alive.any() and not rec["final"]:
             ev = jax.tree.map(lambda x: np.asarray(x)[:n_real], driver.evaluate(state, config.final_eval_episodes))
-            for lane in np.flatnonzero(alive):
-                final[lane_ids[lane]] = (float(ev.stochastic_return[lane]), float(ev.greedy_return[lane]))
-        return final, failures, compile_s, train_s, time.perf_counter() - start
+            rec["final"] = [[p, s, float(ev.stochastic_return[lane]), float(ev.greedy_return[lane])]
+                            for lane, (p, s) in enumerate(lane_ids) if alive[lane]]
+        rec["done"], rec["wall_s"] = True, time.perf_counter() - start
+        return state
     finally:
         driver.close()
 
 
-def _check_out(out_dir: Path):
-    if out_dir.exists():
-        raise ValueError(f"output folder {out_dir} already exists; choose a new --out")
+def _report(run: _Run, config, n_real, k, metrics, alive, last_ev):
+    if run.bar is not None:
+        run.bar.update(n_real * config.batch_size * k)
+        if alive.any():
+            post = {"return": f"{metrics.mean_return[alive, -1].mean():.1f}"}
+            if last_ev is not None:
+                post["eval"] = f"{last_ev.stochastic_return[alive].mean():.1f}"
+            run.bar.set_postfix(post)
+    if run.progress_fn is not None:
+        run.progress_fn(int(metrics.env_steps[0, -1]), {"train/mean_return": metrics.mean_return[:, -1]})
 
 
-def run_sweep(
+def load_run(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, tuple]]:
+    """The config and grid a run folder was started with (``ResumeError`` if it is not one)."""
+    path = Path(out_dir) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ResumeError(f"{out_dir} is not a run folder: cannot read {path.name} ({err})") from None
+    base, grid = (saved["base"], saved["grid"]) if "base" in saved else (saved, {})
+    hints = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(base) - set(hints))
+    if unknown:
+        raise ResumeError(f"{path} has fields this version does not know: {', '.join(unknown)}")
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in base.items()}
+    as_tuple = lambda v: tuple(v) if isinstance(v, list) else v  # noqa: E731 - widths come back as lists
+    return TrainConfig(**fields), {k: tuple(as_tuple(x) for x in v) for k, v in grid.items()}
+
+
+def _reopen(log: _Log, saved: TrainConfig, config: TrainConfig, groups: list[_Group]):
+    """Fit a restored loop state to ``config``'s budget (``ResumeError`` where it cannot be)."""
+    k = config.iterations_per_chunk
+    if config.num_chunks == saved.num_chunks:
+        if log.complete:
+            raise ResumeError(f"the run is complete ({saved.num_iterations * saved.batch_size} env steps per seed); "
+                              "give a larger --total-steps to extend it")
+        return
+    if saved.actor_schedule != "constant":
+        raise ResumeError(f"the budget of a run with actor_schedule={saved.actor_schedule} cannot change: "
+                          "its step sizes depend on the total")
+    if len(groups) > 1:
+        raise ResumeError("the budget of a sweep over static hyperparameters cannot change on resume")
+    rec = log.groups[-1]
+    if config.num_chunks < rec["chunk"]:
+        raise ResumeError(f"the run has done {rec['chunk'] * k * saved.batch_size} env steps per seed; "
+                          f"--total-steps cannot be less")
+    if log.failures():
+        raise ResumeError("a run that became non-finite cannot be extended")
+    old_last = saved.num_chunks - 1
+    if rec["chunk"] > old_last and (old_last + 1) % config.eval_every:
+        # The old budget's last chunk was evaluated because it was the last; in the
+        # longer run it is not, so its rows lose that evaluation as if it never ran.
+        for row in log.rows:
+            if row["iteration"] // k == old_last:
+                row.update({c: None for c in EVAL_COLUMNS.values()})
+    rec["done"], rec["final"] = False, []
+
+
+def prepare(
     config: TrainConfig,
     grid: dict[str, tuple],
     out_dir: str | os.PathLike,
     progress: bool = True,
     progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
     devices=None,
-) -> dict[str, Any]:
+    options: RunOptions = RunOptions(),
+    resume: bool = False,
+) -> Callable[[], dict[str, Any]]:
+    """Check a run and load what it resumes from; the call that runs it (``run_sweep``).
+
+    Raises ``ValueError`` (``ResumeError`` for a resume) for a bad config,
+    grid or options, an existing ``out_dir``, or a folder that cannot be
+    continued as asked, before anything is compiled or written.
+    """
+    from sottac_jax.checkpoints import Checkpointer, CheckpointError
+    from sottac_jax.sweep import validate_grid
+
+    config.validate()
+    options.validate()
+    out_dir = Path(out_dir)
+    grid = validate_grid(config, grid)
+    if not resume:
+        run_folder.check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
+    points = grid_points(config, grid)
+    groups = _groups(points)
+    mesh = LaneMesh(devices)
+    run = _Run(config=config, grid=grid, points=points, groups=groups, out_dir=out_dir, mesh=mesh,
+               options=options, log=_Log(), started=_now(), progress_fn=progress_fn)
+    restored = None
+    if resume:
+        saved, saved_grid = load_run(out_dir)
+        _check_same_run(saved, saved_grid, config, grid)
+        summary = run_folder.read_summary(out_dir) or {}
+        if summary.get("status") == "nonfinite":
+            raise ResumeError(f"the run in {out_dir} stopped non-finite; it cannot be continued")
+        run.started = summary.get("started", run.started)
+        checkpointer = Checkpointer(out_dir, options.keep_checkpoints)
+        if checkpointer.steps():
+            try:
+                step, restored, loop = checkpointer.latest(run.state_shapes)
+            except CheckpointError as err:
+                checkpointer.close()
+                raise ResumeError(str(err)) from None
+            run.log = _Log.from_json(loop)
+            run.last_step = step
+            _reopen(run.log, saved, config, groups)
+        elif summary.get("status") == "complete":
+            checkpointer.close()
+            raise ResumeError(f"the run in {out_dir} is complete and has no checkpoint to extend")
+        checkpointer.close()
+        run.log.resumes.append(_now())
+    if not run.log.groups:
+        run.log.groups = [_new_group_record(len(run.lane_ids(g))) for g in range(len(groups))]
+    return lambda: _execute(run, restored, progress)
+
+
+def run_sweep(config: TrainConfig, grid: dict[str, tuple], out_dir: str | os.PathLike, **kwargs) -> dict[str, Any]:
     """Train every point of ``grid`` × every seed of ``config``; write ``out_dir``.
 
     With an empty ``grid`` this is one run, written as ``experiments.train``
     writes it (``run_experiment``); otherwise the sweep's files
     (``sweep.csv``, ``sweep.png`` and the swept values as ``metrics.csv``
-    columns). Raises ``ValueError`` for a bad config or grid or an existing
-    ``out_dir`` before anything is compiled or written; ``NonFiniteError``
+    columns). ``kwargs`` are ``prepare``'s: ``progress``, ``progress_fn``,
+    ``devices``, ``options`` (checkpoints) and ``resume``.
+
+    Raises what ``prepare`` raises before anything runs; ``NonFiniteError``
     (after writing the files, marked ``"status": "nonfinite"``) when a single
-    run's parameters diverge. In a sweep a diverging lane is dropped from
-    then on and its point marked, while the others go on.
+    run's parameters diverge (in a sweep a diverging lane is dropped from
+    then on and its point marked, while the others go on);
+    ``RunInterrupted`` when a signal stopped it, after a checkpoint.
+    ``resume=True`` continues the run in ``out_dir`` (started with this
+    config and grid; ``total_steps`` may be larger) from its newest loadable
+    checkpoint, or from the start if it has none.
     """
-    config.validate()
-    out_dir = Path(out_dir)
-    _check_out(out_dir)
-    from sottac_jax.sweep import validate_grid
+    return prepare(config, grid, out_dir, **kwargs)()
 
-    grid = validate_grid(config, grid)
-    points = grid_points(config, grid)
-    swept = list(grid)
-    seeds = list(config.seeds)
-    threshold = envs.get_spec(config.env).return_threshold
-    mesh = LaneMesh(devices)
-    log = _Log()
-    groups = _groups(points)
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        total = sum(len(g.points) * len(seeds) * g.config.num_iterations * g.config.batch_size for g in groups)
-        bar = tqdm(total=total, unit="step", unit_scale=True, desc=config.method)
-    final, failures, compile_s, train_s, wall_s = {}, {}, 0.0, 0.0, 0.0
+def _execute(run: _Run, restored, progress: bool) -> dict[str, Any]:
+    from sottac_jax.checkpoints import Checkpointer
+
+    out_dir, groups, config = run.out_dir, run.groups, run.config
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_config(out_dir, config, run.grid)
+    run.checkpointer = Checkpointer(out_dir, run.options.keep_checkpoints)
+    run.metrics = run_folder.MetricsStream(out_dir / "metrics.csv", list(METRIC_COLUMNS) + [HP_PREFIX + n for n in run.grid])
+    run.metrics.rewrite(run.log.rows)
+    run.write_status("running")
     try:
-        for group in groups:
-            f, fail, c, t, w = _run_group(group, points, seeds, mesh, log, stop_on_nonfinite=not swept, bar=bar,
-                                       progress_fn=progress_fn, swept=swept)
-            final.update(f)
-            failures.update(fail)
-            compile_s += c
-            train_s += t
-            wall_s += w
+        with StopRequest() as run.stop:
+            if progress:
+                from tqdm import tqdm
+
+                per_lane = [grp.config.iterations_per_chunk * grp.config.batch_size for grp in groups]
+                total = sum(len(run.lane_ids(g)) * grp.config.num_chunks * per_lane[g] for g, grp in enumerate(groups))
+                done = sum(len(run.lane_ids(g)) * rec["chunk"] * per_lane[g] for g, rec in enumerate(run.log.groups))
+                run.bar = tqdm(total=total, initial=done, unit="step", unit_scale=True, desc=config.method)
+            state = None
+            first = run.current_group()
+            for g in range(len(groups)):
+                if not run.log.groups[g]["done"]:
+                    state = _run_group(run, g, restored if g == first else None)
+            run.save(state)  # the final state: what evaluate loads and an extension continues
+    except (RunInterrupted, NonFiniteError):
+        raise
+    except BaseException as err:
+        run.write_status("interrupted", error=f"{type(err).__name__}: {err}"[:500])
+        raise
     finally:
-        if bar is not None:
-            bar.close()
-    lanes = len(points) * len(seeds)
-    run_steps = log.env_steps
+        if run.bar is not None:
+            run.bar.close()
+        run.checkpointer.close()
+    return _finish(run)
+
+
+def _check_same_run(saved: TrainConfig, saved_grid: dict, config: TrainConfig, grid: dict):
+    mine, theirs = config.to_dict(), saved.to_dict()
+    diff = [k for k in mine if k != "total_steps" and mine[k] != theirs[k]]
+    if diff:
+        raise ResumeError("a resumed run keeps its configuration; these differ from the saved run's: "
+                          + ", ".join(f"{k} ({theirs[k]!r} saved, {mine[k]!r} given)" for k in diff))
+    if {k: tuple(v) for k, v in grid.items()} != {k: tuple(v) for k, v in saved_grid.items()}:
+        raise ResumeError(f"a resumed sweep keeps its grid; saved {saved_grid}, given {grid}")
+
+
+def _finish(run: _Run) -> dict:
+    """The run's files, summary.json (its status) last."""
+    config, log, mesh = run.config, run.log, run.mesh
+    seeds, threshold = run.seeds, envs.get_spec(config.env).return_threshold
+    recs = log.groups
+    compile_s, train_s, wall_s = (sum(r[key] for r in recs) for key in ("compile_s", "train_s", "wall_s"))
     common = {
         "compile_s": compile_s,
         "wall_s": wall_s,
         "train_s": train_s,
-        "env_steps_per_s": run_steps / max(wall_s, 1e-9),
-        "train_env_steps_per_s": run_steps / max(train_s, 1e-9),
-        "lanes": lanes,
+        "env_steps_per_s": log.env_steps / max(wall_s, 1e-9),
+        "train_env_steps_per_s": log.env_steps / max(train_s, 1e-9),
+        "lanes": len(run.points) * len(seeds),
         "devices": mesh.num_devices,
         "jax_version": jax.__version__,
         "device": str(mesh.devices[0]),
+        "started": run.started,
+        "resumes": log.resumes,
+        "last_checkpoint": run.last_step,
+        "provenance": _provenance(mesh),
     }
-    if not swept:
-        summary = _run_summary(config, seeds, log, final.copy(), failures, threshold, common)
+    final, failures = log.final(), log.failures()
+    if not run.swept:
+        summary = _run_summary(config, seeds, log, final, failures, threshold, common)
+        _write_run(run.out_dir, config, log, summary, threshold)
         failure = next(iter(failures.values()), None)
-        _write_run(out_dir, config, log, summary, threshold)
         if failure is not None:
-            raise NonFiniteError(f"{failure}; files in {out_dir} are marked status=nonfinite")
+            raise NonFiniteError(f"{failure}; files in {run.out_dir} are marked status=nonfinite")
         return summary
     from sottac_jax import sweep
 
-    summary = sweep.sweep_summary(config, grid, points, seeds, log.rows, final, failures, threshold, common)
-    sweep.write_sweep(out_dir, config, grid, points, seeds, log, summary, threshold)
+    summary = sweep.sweep_summary(config, run.grid, run.points, seeds, log.rows, final, failures, threshold, common)
+    sweep.write_sweep(run.out_dir, config, run.grid, run.points, seeds, log, summary, threshold)
     return summary
 
 
-def run_experiment(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True,
-                   progress_fn: Callable[[int, dict[str, Any]], None] | None = None, devices=None) -> dict[str, Any]:
+def run_experiment(config: TrainConfig, out_dir: str | os.PathLike, **kwargs) -> dict[str, Any]:
     """Train every seed of ``config`` together and write ``out_dir`` (a sweep of one point).
 
-    Writes ``config.json``, ``metrics.csv`` (a row per seed per iteration),
-    ``timing.csv`` (wall time per chunk), ``summary.json`` and
-    ``learning_curve.png``.
+    Writes ``config.json``, ``metrics.csv`` (a row per seed per iteration,
+    growing as the run goes), ``timing.csv`` (wall time per chunk),
+    ``summary.json``, ``learning_curve.png`` and ``checkpoints/``;
+    ``kwargs`` as ``run_sweep``'s.
     """
-    return run_sweep(config, {}, out_dir, progress=progress, progress_fn=progress_fn, devices=devices)
+    return run_sweep(config, {}, out_dir, **kwargs)
+
+
+def resume(out_dir: str | os.PathLike, total_steps: int | None = None, **kwargs) -> dict[str, Any]:
+    """Continue the run in ``out_dir`` with its saved config and grid (``total_steps`` may extend it)."""
+    config, grid = load_run(out_dir)
+    if total_steps is not None:
+        config = config.replace(total_steps=total_steps)
+    return run_sweep(config, grid, out_dir, resume=True, **kwargs)
+
+
+def _write_config(out_dir: Path, config: TrainConfig, grid: dict):
+    body = config.to_dict() if not grid else {"base": config.to_dict(), "grid": {k: list(v) for k, v in grid.items()}}
+    run_folder.write_json(out_dir / "config.json", body)
 
 
 def _run_summary(config, seeds, log, final, failures, threshold, common) -> dict:
@@ -367,7 +665,7 @@ def _run_summary(config, seeds, log, final, failures, threshold, common) -> dict
     failure = next(iter(failures.values()), None)
     steps = [r["env_steps"] for r in log.rows]
     return {
-        "status": "ok" if failure is None else "nonfinite",
+        "status": "complete" if failure is None else "nonfinite",
         "error": failure,
         "env": config.env,
         "method": config.method,
@@ -412,45 +710,22 @@ def plot_learning_curve(path: Path, title: str, rows: list[dict], seeds, thresho
     ax.set_title(title)
     ax.legend(loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    run_folder.save_figure(fig, path)
     plt.close(fig)
 
 
 def write_metrics(path: Path, rows: list[dict], extra_columns=()):
-    columns = list(METRIC_COLUMNS) + list(extra_columns)
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(columns)
-        for row in rows:
-            writer.writerow([_fmt(row.get(c)) for c in columns])
+    run_folder.write_text(path, run_folder.csv_text(list(METRIC_COLUMNS) + list(extra_columns), rows))
 
 
 def write_timing(path: Path, timing: list[dict]):
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(TIMING_COLUMNS))
-        writer.writeheader()
-        writer.writerows(timing)
-
-
-def atomic_folder(out_dir: Path, write: Callable[[Path], None]):
-    """Write into a temporary folder beside ``out_dir``, then rename it into place."""
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
-    try:
-        write(tmp)
-        os.rename(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    run_folder.write_text(path, run_folder.csv_text(TIMING_COLUMNS, timing))
 
 
 def _write_run(out_dir: Path, config: TrainConfig, log: _Log, summary: dict, threshold):
-    def write(tmp: Path):
-        (tmp / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-        write_metrics(tmp / "metrics.csv", log.rows)
-        write_timing(tmp / "timing.csv", log.timing)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        title = f"{config.env} / {config.method}: mean ± std over {len(config.seeds)} seeds"
-        plot_learning_curve(tmp / "learning_curve.png", title, log.rows, list(config.seeds), threshold)
-
-    atomic_folder(out_dir, write)
+    """A finished run's files; ``summary.json`` last, so its status covers the rest."""
+    write_metrics(out_dir / "metrics.csv", log.rows)
+    write_timing(out_dir / "timing.csv", log.timing)
+    title = f"{config.env} / {config.method}: mean ± std over {len(config.seeds)} seeds"
+    plot_learning_curve(out_dir / "learning_curve.png", title, log.rows, list(config.seeds), threshold)
+    run_folder.write_json(out_dir / "summary.json", summary)

@@ -9,9 +9,7 @@ fraction) and draws ``sweep.png``.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +90,8 @@ def sweep_summary(config, grid, points, seeds, rows, final, failures, threshold,
     ranked = sorted(entries, key=lambda e: (e["final_return_mean"] is None, -(e["final_return_mean"] or 0.0)))
     traced, static = traced_and_static(grid)
     return {
-        "status": "ok" if not failures else "nonfinite",
+        "status": "complete",
+        "nonfinite_points": sum(e["status"] != "ok" for e in entries),
         "env": config.env,
         "method": config.method,
         "grid": {k: list(v) for k, v in grid.items()},
@@ -110,26 +109,20 @@ SWEEP_COLUMNS = ("final_return_mean", "final_return_std", "final_return_median",
 
 
 def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, summary, threshold):
-    from sottac_jax.run import HP_PREFIX, _fmt, atomic_folder, write_metrics, write_timing
+    """A finished sweep's files; ``summary.json`` last, so its status covers the rest."""
+    from sottac_jax import run_folder
+    from sottac_jax.run import HP_PREFIX, write_metrics, write_timing
 
     names = list(grid)
-
-    def write(tmp: Path):
-        base = {"base": config.to_dict(), "grid": {k: list(v) for k, v in grid.items()}}
-        (tmp / "config.json").write_text(json.dumps(base, indent=2) + "\n")
-        write_metrics(tmp / "metrics.csv", log.rows, extra_columns=[HP_PREFIX + n for n in names])
-        write_timing(tmp / "timing.csv", log.timing)
-        by_point = sorted(summary["points"], key=lambda e: e["point"])
-        with open(tmp / "sweep.csv", "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(names + list(SWEEP_COLUMNS) + [f"steps_to_threshold_{s}" for s in seeds])
-            for e in by_point:
-                writer.writerow([_fmt(e[n]) for n in names] + [_fmt(e[c]) for c in SWEEP_COLUMNS]
-                                + [_fmt(x) for x in e["steps_to_threshold"]])
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        plot_sweep(tmp / "sweep.png", config, grid, by_point, seeds)
-
-    atomic_folder(out_dir, write)
+    write_metrics(out_dir / "metrics.csv", log.rows, extra_columns=[HP_PREFIX + n for n in names])
+    write_timing(out_dir / "timing.csv", log.timing)
+    by_point = sorted(summary["points"], key=lambda e: e["point"])
+    columns = names + list(SWEEP_COLUMNS) + [f"steps_to_threshold_{s}" for s in seeds]
+    rows = [{**{n: e[n] for n in names}, **{c: e[c] for c in SWEEP_COLUMNS},
+             **{f"steps_to_threshold_{s}": x for s, x in zip(seeds, e["steps_to_threshold"])}} for e in by_point]
+    run_folder.write_text(out_dir / "sweep.csv", run_folder.csv_text(columns, rows))
+    plot_sweep(out_dir / "sweep.png", config, grid, by_point, seeds)
+    run_folder.write_json(out_dir / "summary.json", summary)
 
 
 def _point_finals(entry) -> np.ndarray:
@@ -142,6 +135,8 @@ def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from sottac_jax import run_folder
 
     names = list(grid)
     title = f"{config.env} / {config.method}: final return over {len(seeds)} seeds"
@@ -185,5 +180,5 @@ def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
             ax.set_ylabel("final return (mean ± std)")
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    run_folder.save_figure(fig, path)
     plt.close(fig)

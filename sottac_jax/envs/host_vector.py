@@ -23,6 +23,7 @@ from __future__ import annotations
 import multiprocessing.connection
 import os
 import pickle
+import signal
 import socket
 import subprocess
 import sys
@@ -208,6 +209,9 @@ def _serve(fd: int):
     ``step``, called every env step, travels as raw bytes (``b"S"`` + actions,
     answered by ``_pack_step``); everything else is pickled after ``b"P"``.
     """
+    # A Ctrl-C in the terminal reaches the whole process group; the parent decides
+    # when to stop (after the chunk, with a checkpoint) and closes the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     conn = multiprocessing.connection.Connection(fd)
     shard = None
     try:
