@@ -74,6 +74,7 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
     parser.add_argument("--keep-checkpoints", type=int, default=RunOptions.keep_checkpoints, metavar="N",
                         help=f"checkpoints kept (default {RunOptions.keep_checkpoints})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_compile_cache_flag(parser)
     hints = typing.get_type_hints(TrainConfig)
     group = parser.add_argument_group(
         "hyperparameters", f"shown defaults are {where}'s (sottac_jax/defaults.py); a flag replaces them"
@@ -93,6 +94,23 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
             kwargs["type"] = hint
         group.add_argument(flag(field.name), **kwargs)
     return parser
+
+
+def add_compile_cache_flag(parser: argparse.ArgumentParser):
+    from sottac_jax.compile_cache import default_dir
+
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help=f"compile everything afresh: do not read or write the persistent compilation cache "
+                             f"(default folder {default_dir()}; $JAX_COMPILATION_CACHE_DIR moves it)")
+
+
+def use_compile_cache(args: argparse.Namespace):
+    from sottac_jax import compile_cache
+
+    if args.no_compile_cache:
+        compile_cache.disable()
+    else:
+        compile_cache.enable()
 
 
 def given_overrides(args: argparse.Namespace) -> dict:

@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         start = run.prepare(config, grid, out, progress=not args.quiet, options=options, resume=bool(args.resume))
     except ValueError as err:
         parser.error(str(err))
+    cli.use_compile_cache(args)
     code, summary = cli.run_or_exit(PROG, out, start)
     if summary is None:
         return code

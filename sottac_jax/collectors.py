@@ -97,7 +97,12 @@ def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
 
 
 def scan_evaluate(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> EvalMetrics:
-    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy.
+    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy (``scan_episode_returns``)."""
+    return eval_result(scan_episode_returns(spec, hp, env, state, num_episodes), num_episodes, jnp)
+
+
+def scan_episode_returns(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> jax.Array:
+    """Returns ``[2E]`` of ``E = num_episodes`` fresh episodes: sampled, then greedy from the same starts.
 
     Both sets run side by side in one loop, each episode to its end or to
     ``max_episode_steps``; the loop stops when every episode has ended.
@@ -125,8 +130,7 @@ def scan_evaluate(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int)
         return t + 1, out.state, out.obs, total, alive
 
     init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool))
-    total = jax.lax.while_loop(cond, body, init)[3]
-    return eval_result(total, num_episodes, jnp)
+    return jax.lax.while_loop(cond, body, init)[3]
 
 
 # -- the host collector (gymnasium) ----------------------------------------------------
@@ -279,7 +283,13 @@ class HostCollector:
         return traj, ep
 
     def evaluate(self, hparams, view: PolicyView, eval_keys, iterations, identity, num_episodes: int) -> EvalMetrics:
-        """Mean return of ``num_episodes`` fresh episodes per lane, sampled and greedy.
+        """Mean return of ``num_episodes`` fresh episodes per lane, sampled and greedy."""
+        total = self.episode_returns(hparams, view, eval_keys, iterations, identity, num_episodes)
+        return eval_result(total, num_episodes, np)
+
+    def episode_returns(self, hparams, view: PolicyView, eval_keys, iterations, identity,
+                        num_episodes: int) -> np.ndarray:
+        """Returns ``[L, 2E]`` of ``E = num_episodes`` fresh episodes per lane, sampled then greedy.
 
         The eval envs are seeded from the lane's ``eval_key`` and iteration
         (the same starts for both modes), the sampling keys from
@@ -310,7 +320,7 @@ class HostCollector:
             if not alive.any():
                 break
         self.timing.eval_s += time.perf_counter() - t0
-        return eval_result(total[position], e, np)
+        return total[position]
 
     @property
     def vector_env(self) -> HostVectorEnv | None:

@@ -144,6 +144,7 @@ class JaxDriver:
         self._chunk = self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0)
         self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
         self._eval = {}
+        self._returns = {}
 
     def _eval_fn(self, num_episodes: int):
         if num_episodes not in self._eval:
@@ -177,6 +178,14 @@ class JaxDriver:
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         return self._eval_fn(num_episodes)(state)
+
+    def episode_returns(self, state: RunState, num_episodes: int) -> jax.Array:
+        """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
+        if num_episodes not in self._returns:
+            spec, env = self.spec, self.env
+            fn = jax.vmap(lambda s: collectors.scan_episode_returns(spec, s.hparams, env, s.learner, num_episodes))
+            self._returns[num_episodes] = self.mesh.jit(fn, (True,))
+        return self._returns[num_episodes](state)
 
     def close(self):
         pass
@@ -288,6 +297,13 @@ class HostDriver:
         ls = state.learner
         view = PolicyView(ls.policy_params, ls.obs_stats)
         return self.collector.evaluate(state.hparams, view, ls.eval_key, ls.iteration, self._identity, num_episodes)
+
+    def episode_returns(self, state: RunState, num_episodes: int) -> np.ndarray:
+        """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
+        ls = state.learner
+        view = PolicyView(ls.policy_params, ls.obs_stats)
+        return self.collector.episode_returns(state.hparams, view, ls.eval_key, ls.iteration, self._identity,
+                                              num_episodes)
 
     def close(self):
         self.collector.close()

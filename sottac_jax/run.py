@@ -27,6 +27,7 @@ import itertools
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -241,12 +242,25 @@ class _Group:
     points: list[int]  # indices into the point list
 
 
-def _groups(points: list[Point]) -> list[_Group]:
+def groups_of(points: list[Point]) -> list[_Group]:
+    """The points grouped by static configuration: one program each, in grid order."""
     groups: dict[tuple, _Group] = {}
     for i, p in enumerate(points):
         groups.setdefault(_static_key(p.config), _Group(config=p.config, points=[]))
         groups[_static_key(p.config)].points.append(i)
     return list(groups.values())
+
+
+def group_lane_ids(group: _Group, seeds) -> list[tuple[int, int]]:
+    """A program's lanes as ``(point, seed)``, points outer."""
+    return [(p, s) for p in group.points for s in seeds]
+
+
+def group_lanes(points: list[Point], group: _Group, seeds, mesh: LaneMesh) -> Lanes:
+    """A program's per-lane inputs, padded to ``mesh.width``."""
+    ids = group_lane_ids(group, seeds)
+    hp = stack_hparams([HParams.from_config(points[p].config) for p, _ in ids])
+    return Lanes(seed_keys([s for _, s in ids]), hp).pad(mesh.width(len(ids)))
 
 
 def _now() -> str:
@@ -283,12 +297,10 @@ class _Run:
         return list(self.grid)
 
     def lane_ids(self, g: int) -> list[tuple[int, int]]:
-        return [(p, s) for p in self.groups[g].points for s in self.seeds]
+        return group_lane_ids(self.groups[g], self.seeds)
 
     def lanes(self, g: int) -> Lanes:
-        ids = self.lane_ids(g)
-        hp = stack_hparams([HParams.from_config(self.points[p].config) for p, _ in ids])
-        return Lanes(seed_keys([s for _, s in ids]), hp).pad(self.mesh.width(len(ids)))
+        return group_lanes(self.points, self.groups[g], self.seeds, self.mesh)
 
     def current_group(self) -> int:
         """The first program not done (the last one once all are)."""
@@ -360,7 +372,13 @@ def _run_group(run: _Run, g: int, restored):
     extras = [{HP_PREFIX + name: run.points[p].values[name] for name in run.swept} for p, _ in lane_ids]
     driver = make_driver(config, run.mesh)
     try:
-        rec["compile_s"] += driver.compile(lanes)
+        if run.bar is not None:
+            run.bar.write(f"compiling {config.env} / {config.method}: {n_real} lanes "
+                          f"(program {g + 1} of {len(run.groups)})", file=sys.stderr)
+        compile_s = driver.compile(lanes)
+        rec["compile_s"] += compile_s
+        if run.bar is not None:
+            run.bar.write(f"compiled in {compile_s:.1f} s", file=sys.stderr)
         start = time.perf_counter() - rec["wall_s"]
         state = driver.init(lanes) if restored is None else driver.restore(lanes, restored)
         alive = np.asarray(rec["alive"], bool)
@@ -451,15 +469,15 @@ def _reopen(log: _Log, saved: TrainConfig, config: TrainConfig, groups: list[_Gr
             raise ResumeError(f"the run is complete ({saved.num_iterations * saved.batch_size} env steps per seed); "
                               "give a larger --total-steps to extend it")
         return
+    rec = log.groups[-1]
+    if config.num_chunks < rec["chunk"]:
+        raise ResumeError(f"the run has done {rec['chunk'] * k * saved.batch_size} env steps per seed; "
+                          f"--total-steps cannot be less")
     if saved.actor_schedule != "constant":
         raise ResumeError(f"the budget of a run with actor_schedule={saved.actor_schedule} cannot change: "
                           "its step sizes depend on the total")
     if len(groups) > 1:
         raise ResumeError("the budget of a sweep over static hyperparameters cannot change on resume")
-    rec = log.groups[-1]
-    if config.num_chunks < rec["chunk"]:
-        raise ResumeError(f"the run has done {rec['chunk'] * k * saved.batch_size} env steps per seed; "
-                          f"--total-steps cannot be less")
     if log.failures():
         raise ResumeError("a run that became non-finite cannot be extended")
     old_last = saved.num_chunks - 1
@@ -498,7 +516,7 @@ def prepare(
     if not resume:
         run_folder.check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
     points = grid_points(config, grid)
-    groups = _groups(points)
+    groups = groups_of(points)
     mesh = LaneMesh(devices)
     run = _Run(config=config, grid=grid, points=points, groups=groups, out_dir=out_dir, mesh=mesh,
                options=options, log=_Log(), started=_now(), progress_fn=progress_fn)

@@ -4,9 +4,19 @@ Float64 is switched on per test (``x64``) with ``jax.enable_x64`` as a context
 manager, never globally: the trainer tests run in JAX's float32 default.
 ``variant`` plays the part of ``chex.variants(with_jit=True, without_jit=True)``
 for pytest: a test that takes it runs once under ``jax.jit`` and once eagerly.
+Compiled programs are cached on disk for the session (``JAX_COMPILATION_CACHE_DIR``).
 """
 
 from __future__ import annotations
+
+import os
+import tempfile
+
+# One persistent compilation cache for the session's processes, the run
+# processes the tests start included (JAX reads the variable when imported):
+# the same program compiled twice is loaded the second time.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(tempfile.gettempdir(), f"sottac-jax-test-xla-cache-{os.getuid()}"))
 
 import sottac_jax  # noqa: F401  first: sets the XLA:CPU flag before any computation (sottac_jax.xla_cpu)
 

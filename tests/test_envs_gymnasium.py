@@ -275,7 +275,7 @@ def test_run_experiment_end_to_end(tmp_path, monkeypatch):
         iterations_per_chunk=2, critic_hidden=(8,), critic_epochs=1, eval_episodes=1, final_eval_episodes=16,
     )
     summary = run_experiment(cfg, tmp_path / "run", progress=False)
-    assert summary["status"] == "ok" and summary["env_steps_per_seed"] == 64
+    assert summary["status"] == "complete" and summary["env_steps_per_seed"] == 64
     assert np.isfinite(summary["mean_final_return"])
     assert (tmp_path / "run" / "metrics.csv").exists()
 

@@ -71,7 +71,7 @@ def test_same_config_twice_gives_identical_files(tmp_path):
     for name in ("config.json", "summary.json", "learning_curve.png", "timing.csv"):
         assert (tmp_path / "a" / name).is_file()
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
-    assert summary["status"] == "ok"
+    assert summary["status"] == "complete"
     assert [s["seed"] for s in summary["seeds"]] == [42, 7]
     for key in ("final_return", "final_greedy_return", "steps_to_threshold"):
         assert key in summary["seeds"][0]

@@ -1,0 +1,89 @@
+"""A saved run's policies on fresh episodes: ``python -m experiments.evaluate``.
+
+``evaluate_run(out_dir)`` loads a checkpoint of a run folder (the final one
+by default), rebuilds its lanes' drivers and runs ``episodes`` fresh
+episodes per lane, sampled and greedy from the same starts. The episodes'
+keys are the lane's evaluation key folded with ``EVALUATE_STREAM`` and the
+iteration reached, so they are none of the episodes the run itself
+evaluated, and the same each time the command runs.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from sottac_jax import run_folder
+from sottac_jax.checkpoints import Checkpointer
+from sottac_jax.drivers import LaneMesh, make_driver
+from sottac_jax.run import grid_points, group_lane_ids, group_lanes, groups_of, load_run
+
+EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys
+
+
+def _stats(x: np.ndarray) -> dict:
+    return {"mean": float(np.mean(x)), "std": float(np.std(x)), "min": float(np.min(x)), "max": float(np.max(x))}
+
+
+def evaluate_run(out_dir: str | os.PathLike, step: int | None = None, episodes: int = 100, devices=None,
+                 stream: int | None = EVALUATE_STREAM) -> dict:
+    """Evaluate checkpoint ``step`` (default the newest) of the run in ``out_dir``.
+
+    ``stream`` is folded into each lane's evaluation key; ``None`` keeps the
+    key itself, so the final checkpoint with ``final_eval_episodes`` episodes
+    repeats the run's own final evaluation.
+
+    Returns (and writes as ``evaluation.json``) per lane: its point's swept
+    values, seed, and the mean, std, min and max return of ``episodes``
+    sampled and ``episodes`` greedy episodes. ``ValueError`` for a folder
+    without checkpoints, an unknown ``step``, or a sweep over static
+    hyperparameters (its programs' states are not all kept).
+    """
+    out_dir = Path(out_dir)
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    config, grid = load_run(out_dir)
+    points = grid_points(config, grid)
+    groups = groups_of(points)
+    if len(groups) > 1:
+        raise ValueError(f"{out_dir} is a sweep over static hyperparameters ({len(groups)} programs); "
+                         "only the last program's state is checkpointed, so it cannot be evaluated whole")
+    checkpointer = Checkpointer(out_dir, keep=1_000_000)  # never deletes: nothing is saved here
+    try:
+        steps = checkpointer.steps()
+        if not steps:
+            raise ValueError(f"{out_dir} has no checkpoint to evaluate")
+        if step is None:
+            step = steps[-1]
+        elif step not in steps:
+            raise ValueError(f"no checkpoint {step} in {out_dir}; there are: {', '.join(map(str, steps))}")
+        mesh = LaneMesh(devices)
+        group, seeds = groups[0], list(config.seeds)
+        lanes = group_lanes(points, group, seeds, mesh)
+        driver = make_driver(config, mesh)
+        try:
+            saved, loop = checkpointer.restore(step, driver.state_shapes(lanes))
+            if stream is not None:
+                keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(saved.learner.eval_key)
+                saved = saved.replace(learner=saved.learner.replace(eval_key=np.asarray(keys)))
+            state = driver.restore(lanes, saved)
+            returns = np.asarray(driver.episode_returns(state, episodes))
+            iteration = int(np.asarray(saved.learner.iteration).reshape(-1)[0])
+            env_steps = int(np.asarray(saved.learner.env_steps).reshape(-1)[0])
+        finally:
+            driver.close()
+    finally:
+        checkpointer.close()
+    lanes_out = []
+    for lane, (p, s) in enumerate(group_lane_ids(group, seeds)):
+        lanes_out.append({**points[p].values, "seed": s, "sampled": _stats(returns[lane, :episodes]),
+                          "greedy": _stats(returns[lane, episodes:])})
+    result = {"run": str(out_dir), "env": config.env, "method": config.method, "checkpoint": step,
+              "iteration": iteration, "env_steps_per_seed": env_steps, "episodes": episodes,
+              "complete": bool(loop.get("groups")) and all(g["done"] for g in loop["groups"]),
+              "swept": list(grid), "lanes": lanes_out}
+    run_folder.write_json(out_dir / "evaluation.json", result)
+    return result

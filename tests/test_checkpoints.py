@@ -1,0 +1,220 @@
+"""Checkpoints, resume, the run folder while it runs, and evaluating a saved run.
+
+The runs are real ``python -m experiments.train`` processes, stopped by
+SIGINT, SIGTERM and SIGKILL, and continued with ``--resume``; their files
+must be byte for byte those of the same run left alone (timings aside).
+The compiled programs come from the test session's compilation cache
+(``conftest``), so each process after the first starts in seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import evaluate as evaluate_cli
+from experiments import train as cli
+from sottac_jax.run import VOLATILE_SUMMARY_KEYS
+
+ROOT = Path(__file__).resolve().parent.parent
+# 200 chunks of 2 iterations x 128 steps: long enough to stop on purpose, a second or two to run.
+TINY = ["--quiet", "--seeds", "1", "2", "--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2",
+        "--eval-episodes", "2", "--eval-every", "2", "--final-eval-episodes", "16"]
+LONG = TINY + ["--total-steps", str(200 * 256)]
+ROWS_PER_CHUNK = 2 * 2  # seeds x iterations
+
+
+def _start(args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "experiments.train", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _rows(run: Path) -> int:
+    try:
+        return max(0, len((run / "metrics.csv").read_text().splitlines()) - 1)
+    except OSError:
+        return 0
+
+
+def _steps(run: Path) -> list[int]:
+    folder = run / "checkpoints"
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit()) if folder.exists() else []
+
+
+def _wait(proc: subprocess.Popen, until, what: str, timeout: float = 240.0):
+    start = time.monotonic()
+    while not until():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the run ended (rc {proc.returncode}) before {what}:\n{err[-3000:]}")
+        if time.monotonic() - start > timeout:
+            proc.kill()
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def _summary(run: Path) -> dict:
+    return json.loads((run / "summary.json").read_text())
+
+
+def _comparable(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in VOLATILE_SUMMARY_KEYS + ("last_checkpoint",)}
+
+
+def _assert_same_run(run: Path, ref: Path):
+    assert (run / "metrics.csv").read_bytes() == (ref / "metrics.csv").read_bytes()
+    assert _comparable(_summary(run)) == _comparable(_summary(ref))
+    assert (run / "config.json").read_bytes() == (ref / "config.json").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref") / "run"
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", *LONG, "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_stopped_by_sigint_sigterm_and_kill_then_resumed_is_the_uninterrupted_run(reference, tmp_path):
+    run = tmp_path / "run"
+    # 1. SIGINT: a checkpoint, status interrupted, the command to continue, exit 130.
+    proc = _start(LONG + ["--out", str(run), "--checkpoint-every", "0"])
+    _wait(proc, lambda: _rows(run) >= 2 * ROWS_PER_CHUNK, "two chunks")
+    assert _summary(run)["status"] == "running"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert f"python -m experiments.train --resume {run}" in err
+    first = _summary(run)
+    assert first["status"] == "interrupted" and first["last_checkpoint"] == _steps(run)[-1]
+    assert _rows(run) == first["chunks_done"] * ROWS_PER_CHUNK < 200 * ROWS_PER_CHUNK
+    # 2. Resumed, then SIGTERM: exit 143.
+    done = _rows(run)
+    proc = _start(["--resume", str(run), "--quiet", "--checkpoint-every", "0"])
+    _wait(proc, lambda: _rows(run) >= done + 2 * ROWS_PER_CHUNK, "two more chunks")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err[-3000:]
+    assert _summary(run)["status"] == "interrupted" and len(_summary(run)["resumes"]) == 1
+    # 3. Resumed with checkpoints every 0.2 s, then SIGKILL: no chance to save or mark anything.
+    last = _steps(run)[-1]
+    proc = _start(["--resume", str(run), "--quiet", "--checkpoint-every", "0.2"])
+    _wait(proc, lambda: len([s for s in _steps(run) if s > last]) >= 2, "two new checkpoints")
+    proc.kill()
+    proc.communicate(timeout=60)
+    assert _summary(run)["status"] == "running"  # the process is gone; --resume continues it
+    # A save cut short leaves orbax's temporary folder, and a damaged checkpoint must
+    # be skipped: the newest is corrupted here, so the resume starts from the one before.
+    steps = _steps(run)
+    (run / "checkpoints" / f"{steps[-1] + 1}.orbax-checkpoint-tmp-1234").mkdir()
+    for path in (run / "checkpoints" / str(steps[-1]) / "state").rglob("*"):
+        if path.is_file() and path.parent.name == "d":
+            path.write_bytes(b"torn")
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", "--resume", str(run), "--quiet"], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"checkpoint step {steps[-1]}" in proc.stderr and "skipping it" in proc.stderr
+    assert _summary(run)["status"] == "complete" and len(_summary(run)["resumes"]) == 3
+    _assert_same_run(run, reference)
+
+
+def test_resume_refuses_what_would_change_the_run(reference, tmp_path, capsys):
+    cases = [
+        (["--actor-lr", "99"], "--actor-lr 99.0 (the run has"),
+        (["--seeds", "1", "3"], "--seeds 1 3 (the run has 1 2)"),
+        (["--method", "npg"], "--method npg (the run has acgn2)"),
+        ([], "the run is complete"),
+        (["--total-steps", "256"], "cannot be less"),
+        (["--out", str(tmp_path / "x")], "not both"),
+    ]
+    before = sorted(p.name for p in reference.rglob("*"))
+    for extra, message in cases:
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["--resume", str(reference), "--quiet", *extra])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert message in err, (extra, err)
+    with pytest.raises(SystemExit) as exc:  # a linear step-size schedule depends on the budget
+        cli.main(["--resume", str(reference), "--quiet", "--total-steps", str(400 * 256)])
+    assert "actor_schedule=linear" in capsys.readouterr().err
+    assert sorted(p.name for p in reference.rglob("*")) == before
+    with pytest.raises(SystemExit):
+        cli.main(["--resume", str(tmp_path / "nothing"), "--quiet"])
+    assert "not a run folder" in capsys.readouterr().err
+
+
+def test_out_names_a_complete_or_an_unfinished_run(reference, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(TINY + ["--out", str(reference)])
+    assert exc.value.code == 2 and "holds a complete run" in capsys.readouterr().err
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(reference, unfinished)
+    summary = _summary(unfinished)
+    (unfinished / "summary.json").write_text(json.dumps({**summary, "status": "interrupted"}))
+    with pytest.raises(SystemExit) as exc:
+        cli.main(TINY + ["--out", str(unfinished)])
+    assert exc.value.code == 2
+    assert f"continue it with: python -m experiments.train --resume {unfinished}" in capsys.readouterr().err
+
+
+def test_a_larger_budget_extends_a_complete_run_exactly(tmp_path):
+    args = TINY + ["--actor-schedule", "constant"]
+    long, short = tmp_path / "long", tmp_path / "short"
+    # 7 chunks against 5: the short run's last chunk (index 4) is evaluated only as its last.
+    assert cli.main(args + ["--total-steps", str(7 * 256), "--out", str(long)]) == 0
+    assert cli.main(args + ["--total-steps", str(5 * 256), "--out", str(short)]) == 0
+    assert _summary(short)["status"] == "complete"
+    assert cli.main(["--resume", str(short), "--quiet", "--total-steps", str(7 * 256)]) == 0
+    _assert_same_run(short, long)
+
+
+def test_evaluate_loads_the_final_state(reference, capsys):
+    from sottac_jax.evaluation import evaluate_run
+
+    summary = _summary(reference)
+    # The run's own final evaluation (its keys, its 16 episodes) from the checkpoint: the same numbers.
+    own = evaluate_run(reference, episodes=16, stream=None)
+    for lane, seed in zip(own["lanes"], summary["seeds"]):
+        assert lane["seed"] == seed["seed"]
+        assert lane["sampled"]["mean"] == pytest.approx(seed["final_return"], rel=1e-6)
+        assert lane["greedy"]["mean"] == pytest.approx(seed["final_greedy_return"], rel=1e-6)
+    assert evaluate_cli.main([str(reference), "--episodes", "20"]) == 0
+    table = capsys.readouterr().out
+    assert "checkpoint 200 (final, 51,200 env steps per seed)" in table
+    result = json.loads((reference / "evaluation.json").read_text())
+    assert result["episodes"] == 20 and [lane["seed"] for lane in result["lanes"]] == [1, 2]
+    for lane in result["lanes"]:
+        for mode in ("sampled", "greedy"):
+            s = lane[mode]
+            assert 0 < s["min"] <= s["mean"] <= s["max"] <= 500 and s["std"] >= 0
+    again = evaluate_run(reference, episodes=20)
+    assert again["lanes"] == result["lanes"]  # fresh episodes, the same each time
+    assert not np.allclose([x["sampled"]["mean"] for x in again["lanes"]],
+                           [x["sampled"]["mean"] for x in own["lanes"]])
+    with pytest.raises(SystemExit) as exc:
+        evaluate_cli.main([str(reference), "--checkpoint", "7"])
+    assert exc.value.code == 2 and "no checkpoint 7" in capsys.readouterr().err
+
+
+def test_the_folder_exists_from_the_start_and_grows(tmp_path):
+    run = tmp_path / "run"
+    proc = _start(LONG + ["--out", str(run), "--checkpoint-every", "0"])
+    _wait(proc, lambda: _rows(run) >= ROWS_PER_CHUNK, "one chunk")
+    summary = _summary(run)
+    assert summary["status"] == "running" and summary["chunks_total"] == 200
+    assert json.loads((run / "config.json").read_text())["seeds"] == [1, 2]
+    seen = _rows(run)
+    _wait(proc, lambda: _rows(run) > seen, "more rows")
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no half-written file left behind
