@@ -73,6 +73,9 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
                              f"(default {RunOptions.checkpoint_every:g}); SIGINT/SIGTERM always save one")
     parser.add_argument("--keep-checkpoints", type=int, default=RunOptions.keep_checkpoints, metavar="N",
                         help=f"checkpoints kept (default {RunOptions.keep_checkpoints})")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="also write TensorBoard event files under OUT/tensorboard (train/, eval/, actor/, "
+                             "critic/, perf/ scalars per seed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_compile_cache_flag(parser)
     hints = typing.get_type_hints(TrainConfig)
@@ -140,7 +143,8 @@ def config_from_args(args: argparse.Namespace, **extra) -> TrainConfig:
 
 
 def run_options(args: argparse.Namespace) -> RunOptions:
-    return RunOptions(checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints).validate()
+    return RunOptions(checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
+                      tensorboard=args.tensorboard).validate()
 
 
 def resumed_config(args: argparse.Namespace, grid: dict | None = None) -> tuple[TrainConfig, dict]:

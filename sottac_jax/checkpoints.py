@@ -64,7 +64,8 @@ class Checkpointer:
         """Save ``state`` (a pytree of arrays, fetched to the host) and ``loop`` (JSON) as ``step``."""
         ocp = self._ocp
         leaves = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state))]
-        arrays = dict(zip(_leaf_names(len(leaves)), leaves))
+        # orbax cannot store empty arrays (MJX's contact buffers can be); their shape is the run's to know.
+        arrays = {n: x for n, x in zip(_leaf_names(len(leaves)), leaves) if x.size}
         args = ocp.args.Composite(state=ocp.args.StandardSave(arrays), loop=ocp.args.JsonSave(loop))
         if step in self._manager.all_steps():
             # The final state replaces the last chunk's checkpoint of the same step.
@@ -81,19 +82,21 @@ class Checkpointer:
         """
         ocp = self._ocp
         expected, treedef = jax.tree.flatten(like)
-        names = _leaf_names(len(expected))
-        target = {n: np.zeros(x.shape, x.dtype) for n, x in zip(names, expected)}
+        all_names = _leaf_names(len(expected))
+        names = [n for n, x in zip(all_names, expected) if int(np.prod(x.shape))]
         meta = self._manager.item_metadata(step)["state"]
         saved = sorted(meta.keys()) if meta is not None else []
         if saved != names:
             raise CheckpointError(f"step {step} holds {len(saved)} arrays, this run's state has {len(names)}")
-        for n, x in zip(names, expected):
-            if tuple(meta[n].shape) != tuple(x.shape) or np.dtype(meta[n].dtype) != np.dtype(x.dtype):
+        for n, x in zip(all_names, expected):
+            if n in meta and (tuple(meta[n].shape) != tuple(x.shape) or np.dtype(meta[n].dtype) != np.dtype(x.dtype)):
                 raise CheckpointError(f"step {step}: array {n} is {meta[n].dtype}{list(meta[n].shape)}, "
                                       f"this run's is {np.dtype(x.dtype)}{list(x.shape)}")
+        target = {n: np.zeros(x.shape, x.dtype) for n, x in zip(all_names, expected) if n in meta}
         args = ocp.args.Composite(state=ocp.args.StandardRestore(target), loop=ocp.args.JsonRestore())
         out = self._manager.restore(step, args=args)
-        leaves = [np.asarray(out.state[n]) for n in names]
+        leaves = [np.asarray(out.state[n]) if n in meta else np.zeros(x.shape, x.dtype)
+                  for n, x in zip(all_names, expected)]
         return jax.tree.unflatten(treedef, leaves), dict(out.loop)
 
     def latest(self, like_for) -> tuple[int, Any, dict]:

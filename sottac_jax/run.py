@@ -69,11 +69,13 @@ class RunOptions:
     """How a run keeps itself; none of it changes the run's numbers.
 
     ``checkpoint_every``: seconds of wall time between checkpoints (0: only
-    at the end and on a signal); ``keep_checkpoints``: how many are kept.
+    at the end and on a signal); ``keep_checkpoints``: how many are kept;
+    ``tensorboard``: write TensorBoard event files too.
     """
 
     checkpoint_every: float = 60.0
     keep_checkpoints: int = 2
+    tensorboard: bool = False  # event files under <run>/tensorboard (sottac_jax.tensorboard)
 
     def validate(self) -> "RunOptions":
         if not (math.isfinite(self.checkpoint_every) and self.checkpoint_every >= 0):
@@ -282,6 +284,7 @@ class _Run:
     started: str
     checkpointer: Any = None
     metrics: run_folder.MetricsStream | None = None
+    tensorboard: Any = None
     stop: StopRequest | None = None
     bar: Any = None
     progress_fn: Callable | None = None
@@ -417,6 +420,9 @@ def _run_group(run: _Run, g: int, restored):
                                    "eval_s": t2 - t1, "wall_s": t2 - start})
             log.rows += rows
             run.metrics.append(rows)
+            if run.tensorboard is not None:
+                run.tensorboard.write(rows, [HP_PREFIX + n for n in run.swept], None if stopped else log.timing[-1],
+                                      int(alive.sum()), config.batch_size * k)
             rec["chunk"], rec["alive"], rec["wall_s"] = chunk + 1, alive.tolist(), time.perf_counter() - start
             _report(run, config, n_real, k, metrics, alive, last_ev)
             if stopped:
@@ -578,6 +584,11 @@ def _execute(run: _Run, restored, progress: bool) -> dict[str, Any]:
     run.checkpointer = Checkpointer(out_dir, run.options.keep_checkpoints)
     run.metrics = run_folder.MetricsStream(out_dir / "metrics.csv", list(METRIC_COLUMNS) + [HP_PREFIX + n for n in run.grid])
     run.metrics.rewrite(run.log.rows)
+    if run.options.tensorboard:
+        from sottac_jax.tensorboard import TensorBoardLog, lane_name
+
+        run.tensorboard = TensorBoardLog(out_dir, {(tuple(pt.values[n] for n in run.grid), s): lane_name(pt.values, s)
+                                                   for pt in run.points for s in run.seeds})
     run.write_status("running")
     try:
         with StopRequest() as run.stop:
@@ -602,6 +613,8 @@ def _execute(run: _Run, restored, progress: bool) -> dict[str, Any]:
     finally:
         if run.bar is not None:
             run.bar.close()
+        if run.tensorboard is not None:
+            run.tensorboard.close()
         run.checkpointer.close()
     return _finish(run)
 

@@ -85,18 +85,40 @@ def reference(tmp_path_factory) -> Path:
 
 
 def test_stopped_by_sigint_sigterm_and_kill_then_resumed_is_the_uninterrupted_run(reference, tmp_path):
-    run = tmp_path / "run"
+    _stop_and_resume(LONG, tmp_path / "run", reference, chunks=200)
+
+
+@pytest.mark.slow
+def test_a_brax_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
+    args = ["--quiet", "--env", "reacher", "--method", "npg", "--seeds", "1", "2", "--num-envs", "4",
+            "--rollout-steps", "32", "--iterations-per-chunk", "2", "--eval-episodes", "2", "--eval-every", "2",
+            "--final-eval-episodes", "16", "--total-steps", str(200 * 256)]
+    ref = tmp_path / "ref"
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", *args, "--out", str(ref)], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _stop_and_resume(args, tmp_path / "run", ref, chunks=200)
+
+
+def _stop_and_resume(long_args, run: Path, reference: Path, chunks: int):
+    """Stop ``long_args``'s run by SIGINT, SIGTERM and SIGKILL, resume it each time, compare with ``reference``."""
     # 1. SIGINT: a checkpoint, status interrupted, the command to continue, exit 130.
-    proc = _start(LONG + ["--out", str(run), "--checkpoint-every", "0"])
-    _wait(proc, lambda: _rows(run) >= 2 * ROWS_PER_CHUNK, "two chunks")
-    assert _summary(run)["status"] == "running"
+    # The folder is there from the start, and metrics.csv grows as the run goes.
+    proc = _start(long_args + ["--out", str(run), "--checkpoint-every", "0"])
+    _wait(proc, lambda: _rows(run) >= ROWS_PER_CHUNK, "one chunk")
+    summary = _summary(run)
+    assert summary["status"] == "running" and summary["chunks_total"] == chunks
+    assert json.loads((run / "config.json").read_text())["seeds"] == [1, 2]
+    seen = _rows(run)
+    _wait(proc, lambda: _rows(run) >= seen + ROWS_PER_CHUNK, "one more chunk")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-3000:]
     assert f"python -m experiments.train --resume {run}" in err
     first = _summary(run)
     assert first["status"] == "interrupted" and first["last_checkpoint"] == _steps(run)[-1]
-    assert _rows(run) == first["chunks_done"] * ROWS_PER_CHUNK < 200 * ROWS_PER_CHUNK
+    assert _rows(run) == first["chunks_done"] * ROWS_PER_CHUNK < chunks * ROWS_PER_CHUNK
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no half-written file left behind
     # 2. Resumed, then SIGTERM: exit 143.
     done = _rows(run)
     proc = _start(["--resume", str(run), "--quiet", "--checkpoint-every", "0"])
@@ -205,16 +227,21 @@ def test_evaluate_loads_the_final_state(reference, capsys):
     assert exc.value.code == 2 and "no checkpoint 7" in capsys.readouterr().err
 
 
-def test_the_folder_exists_from_the_start_and_grows(tmp_path):
-    run = tmp_path / "run"
-    proc = _start(LONG + ["--out", str(run), "--checkpoint-every", "0"])
-    _wait(proc, lambda: _rows(run) >= ROWS_PER_CHUNK, "one chunk")
-    summary = _summary(run)
-    assert summary["status"] == "running" and summary["chunks_total"] == 200
-    assert json.loads((run / "config.json").read_text())["seeds"] == [1, 2]
-    seen = _rows(run)
-    _wait(proc, lambda: _rows(run) > seen, "more rows")
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=120)
-    assert proc.returncode == 130
-    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no half-written file left behind
+def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_path):
+    from sottac_jax.checkpoints import Checkpointer, CheckpointError
+
+    state = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "contacts": np.zeros((2, 0), np.int32),
+             "key": np.array([[1, 2], [3, 4]], np.uint32)}
+    ckpt = Checkpointer(tmp_path, keep=2)
+    for step in (1, 2, 3):
+        ckpt.save(step, {**state, "w": state["w"] + step}, {"chunk": step, "x": [1.5, None]})
+    assert ckpt.steps() == [2, 3]
+    back, loop = ckpt.restore(3, state)
+    assert loop == {"chunk": 3, "x": [1.5, None]}
+    assert back["w"].dtype == np.float32 and np.array_equal(back["w"], state["w"] + 3)
+    assert back["contacts"].shape == (2, 0) and np.array_equal(back["key"], state["key"])
+    with pytest.raises(CheckpointError, match=r"array .* is float32\[2, 3\], this run's is float32\[3, 3\]"):
+        ckpt.restore(3, {**state, "w": np.zeros((3, 3), np.float32)})
+    with pytest.raises(CheckpointError, match="holds 2 arrays, this run's state has 3"):
+        ckpt.restore(3, {**state, "b": np.ones(2, np.float32)})
+    ckpt.close()

@@ -280,6 +280,41 @@ def test_run_experiment_end_to_end(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "metrics.csv").exists()
 
 
+def test_resume_restores_the_learners_and_restarts_the_envs(tmp_path, monkeypatch):
+    """A host env (a Box2D world, here gymnasium's CartPole for speed) cannot be saved:
+    the learners continue exactly, the envs start again."""
+    import csv
+
+    from sottac_jax.envs.host_vector import WORKERS_ENV_VAR
+    from sottac_jax.evaluation import evaluate_run
+    from sottac_jax.run import resume, run_experiment
+
+    monkeypatch.setenv(WORKERS_ENV_VAR, "0")
+    cfg = default_config(
+        "gymnasium:CartPole-v1", "acgn2", seeds=(42, 7), num_envs=2, rollout_steps=16, total_steps=64,
+        actor_schedule="constant",
+        iterations_per_chunk=2, critic_hidden=(8,), critic_epochs=1, eval_episodes=1, eval_every=2,
+        final_eval_episodes=16,
+    )
+    short, long = tmp_path / "short", tmp_path / "long"
+    summary = run_experiment(cfg, short, progress=False)
+    # The final checkpoint holds the final learners: their own evaluation again gives the same returns.
+    own = evaluate_run(short, episodes=16, stream=None)
+    assert [lane["sampled"]["mean"] for lane in own["lanes"]] == pytest.approx(
+        [s["final_return"] for s in summary["seeds"]], rel=1e-6)
+    run_experiment(cfg.replace(total_steps=128), long, progress=False)
+    extended = resume(short, total_steps=128, progress=False)
+    assert extended["status"] == "complete" and extended["env_steps_per_seed"] == 128
+    rows = {name: list(csv.DictReader(open(tmp_path / name / "metrics.csv"))) for name in ("short", "long")}
+    assert [r["iteration"] for r in rows["short"]] == [r["iteration"] for r in rows["long"]]
+    # One chunk of two iterations, then the resume: its rows are the longer run's (the
+    # evaluation after it dropped, as the longer run evaluates every second chunk only).
+    before = [r for r in rows["long"] if int(r["iteration"]) < 2]
+    assert [r for r in rows["short"] if int(r["iteration"]) < 2] == before
+    after = lambda name: [r["critic_loss"] for r in rows[name] if int(r["iteration"]) >= 2]  # noqa: E731
+    assert after("short") != after("long")  # new episodes from the resume on
+
+
 def test_worker_processes_import_no_jax(short_lander):
     vec = HostVectorEnv(short_lander, 2, num_workers=2)
     try:

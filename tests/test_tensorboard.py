@@ -1,0 +1,54 @@
+"""``--tensorboard``: every metrics.csv value is an event, under its namespaced tag, per seed."""
+
+from __future__ import annotations
+
+import csv
+import struct
+
+import pytest
+
+from experiments import train as cli
+from sottac_jax.run import METRIC_COLUMNS
+from sottac_jax.tensorboard import AXES, TAGS
+
+
+def _events(folder):
+    """``{tag: {step: value}}`` from the TFRecord event files in ``folder``."""
+    from tensorboardX.proto import event_pb2
+
+    out = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        at = 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            record = data[at + 12:at + 12 + length]
+            at += 12 + length + 4
+            event = event_pb2.Event.FromString(record)
+            for value in event.summary.value:
+                out.setdefault(value.tag, {})[event.step] = value.simple_value
+    return out
+
+
+def test_every_metric_column_has_a_namespaced_tag():
+    assert set(TAGS) | set(AXES) == set(METRIC_COLUMNS)
+    assert all(tag.split("/")[0] in ("train", "eval", "actor", "critic") for tag in TAGS.values())
+
+
+def test_tensorboard_events_hold_the_metrics(tmp_path):
+    out = tmp_path / "run"
+    argv = ["--quiet", "--seeds", "1", "2", "--total-steps", "1024", "--num-envs", "4", "--rollout-steps", "32",
+            "--iterations-per-chunk", "2", "--eval-episodes", "2", "--final-eval-episodes", "16", "--tensorboard",
+            "--out", str(out)]
+    assert cli.main(argv) == 0
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    for seed in ("1", "2"):
+        events = _events(out / "tensorboard" / f"seed-{seed}")
+        assert {"perf/env_steps_per_s", "perf/chunk_s"} <= set(events)
+        own = [r for r in rows if r["seed"] == seed]
+        for column, tag in TAGS.items():
+            expected = {int(r["env_steps"]): float(r[column]) for r in own if r[column] != ""}
+            assert expected, column
+            assert set(events[tag]) == set(expected), tag
+            for step, value in expected.items():
+                assert events[tag][step] == pytest.approx(value, rel=1e-6, abs=1e-30, nan_ok=True), (tag, step)
