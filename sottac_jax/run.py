@@ -149,7 +149,10 @@ class _Log:
     def from_json(cls, loop: dict) -> "_Log":
         if loop.get("version") != LOOP_VERSION:
             raise ResumeError(f"checkpoint loop state version {loop.get('version')}, this code reads {LOOP_VERSION}")
-        return cls(**{f.name: loop[f.name] for f in dataclasses.fields(cls)})
+        log = cls(**{f.name: loop[f.name] for f in dataclasses.fields(cls)})
+        # JSON has no tuples: a swept width (``hp_critic_hidden``) comes back as a list.
+        log.rows = [{k: tuple(v) if isinstance(v, list) else v for k, v in row.items()} for row in log.rows]
+        return log
 
     @property
     def chunks_done(self) -> int:
@@ -339,7 +342,8 @@ class _Run:
 
     def save(self, state):
         step = self.log.chunks_done
-        self.checkpointer.save(step, state, self.log.to_json())
+        loop = {**self.log.to_json(), "config": self.config.to_dict(), "grid": {k: list(v) for k, v in self.grid.items()}}
+        self.checkpointer.save(step, state, loop)
         self.last_save, self.last_step = time.perf_counter(), step
 
     def after_chunk(self, state):

@@ -10,6 +10,7 @@ The compiled programs come from the test session's compilation cache
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -245,3 +246,38 @@ def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_pat
     with pytest.raises(CheckpointError, match="holds 2 arrays, this run's state has 3"):
         ckpt.restore(3, {**state, "b": np.ones(2, np.float32)})
     ckpt.close()
+
+
+def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path):
+    """In process: the progress callback sends the signal, as a Ctrl-C between chunks would."""
+    from sottac_jax.defaults import default_config
+    from sottac_jax.interrupts import RunInterrupted
+    from sottac_jax.run import RunOptions, resume, run_sweep
+
+    config = default_config("cartpole", "acgn2", seeds=(1, 2), num_envs=4, rollout_steps=32, iterations_per_chunk=2,
+                            eval_episodes=2, eval_every=2, final_eval_episodes=16, total_steps=12 * 256)
+    grid = {"actor_lr": (3.0, 6.0), "critic_hidden": ((8,), (16,))}  # traced x static: two programs
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    run_sweep(config, grid, ref, progress=False)
+    calls = {"n": 0}
+
+    def stop_at(chunk):
+        def progress_fn(steps, _):
+            calls["n"] += 1
+            if calls["n"] == chunk:
+                os.kill(os.getpid(), signal.SIGINT)
+        return progress_fn
+
+    options = RunOptions(checkpoint_every=0)
+    with pytest.raises(RunInterrupted) as exc:  # inside the first program
+        run_sweep(config, grid, run, progress=False, progress_fn=stop_at(5), options=options)
+    assert exc.value.exit_code == 130 and exc.value.step == 5
+    calls["n"] = 0
+    with pytest.raises(RunInterrupted) as exc:  # inside the second
+        resume(run, progress=False, progress_fn=stop_at(10), options=options)
+    assert exc.value.step == 12 + 3
+    summary = resume(run, progress=False, options=options)
+    assert summary["status"] == "complete" and len(summary["resumes"]) == 2
+    for name in ("metrics.csv", "sweep.csv", "config.json"):
+        assert (run / name).read_bytes() == (ref / name).read_bytes(), name
+    assert _comparable(_summary(run)) == _comparable(_summary(ref))
