@@ -67,7 +67,10 @@ def _summary(run: Path) -> dict:
 
 
 def _comparable(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k not in VOLATILE_SUMMARY_KEYS + ("last_checkpoint",)}
+    out = {k: v for k, v in summary.items() if k not in VOLATILE_SUMMARY_KEYS + ("last_checkpoint",)}
+    # The commit is the finishing process's: it moves when the checkout changes under a running test.
+    out["provenance"] = {k: v for k, v in out["provenance"].items() if k != "git_commit"}
+    return out
 
 
 def _assert_same_run(run: Path, ref: Path):
