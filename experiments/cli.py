@@ -190,18 +190,21 @@ def default_out_dir(config: TrainConfig, prefix: str = "") -> Path:
     return path
 
 
-def run_or_exit(prog: str, out: Path, start) -> tuple[int, dict | None]:
-    """``start()`` (a run), with a stop by signal said as how to continue: ``(exit status, summary)``."""
+def run_or_exit(prog: str, out: Path, start, again: str | None = None) -> tuple[int, dict | None]:
+    """``start()`` (a run), with a stop by signal said as how to continue: ``(exit status, summary)``.
+
+    ``again`` is the command that continues it (default ``prog --resume out``)."""
+    again = again or f"{prog} --resume {out}"
     from sottac_jax.interrupts import RunInterrupted
     from sottac_jax.run import NonFiniteError
 
     try:
         return 0, start()
     except RunInterrupted as err:
-        print(f"{err}\ncontinue with: {prog} --resume {err.out_dir}", file=sys.stderr)
+        print(f"{err}\ncontinue with: {again}", file=sys.stderr)
         return err.exit_code, None
     except KeyboardInterrupt:
-        print(f"stopped at once; continue from the last checkpoint with: {prog} --resume {out}", file=sys.stderr)
+        print(f"stopped at once; continue from the last checkpoint with: {again}", file=sys.stderr)
         return 130, None
     except NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -285,7 +285,7 @@ def eval_actions(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: 
     return jnp.where(greedy.reshape((-1,) + (1,) * (modes.ndim - 1)), modes, sampled)
 
 
-def _critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key):
+def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key):
     """``critic_epochs`` Adam passes of TD(0) over a batch of ``[T, N, ...]`` arrays.
 
     Each pass shuffles the rollout's ``T`` time steps and splits them into
@@ -341,7 +341,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         next_obs=normalize_obs(spec, state, traj.next_obs),
         reward=traj.reward * hp.reward_scale,
     )
-    critic_params, critic_opt_state, critic_loss = _critic_update(
+    critic_params, critic_opt_state, critic_loss = critic_update(
         spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic
     )
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)

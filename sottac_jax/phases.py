@@ -1,0 +1,80 @@
+"""Where an iteration's time goes: a benchmark pass of the trainer's real jitted phases.
+
+``phase_seconds(config)`` builds the driver of ``config`` (all its seeds as
+lanes), then times, each as its own jitted ``vmap`` over the lanes:
+
+- ``rollout``: one batch (``collectors.scan_rollout``, or the host
+  collector stepping gymnasium for a host env);
+- ``critic``: the critic's TD(0) epochs on that batch (``learner.critic_update``);
+- ``update``: the whole learner update (critic, then the actor step with its
+  operator and solver); ``actor`` is ``update - critic``.
+
+Each is run once to compile (not counted), then ``repeats`` times on the
+same inputs; the medians are returned, in seconds per iteration of all lanes.
+"""
+
+from __future__ import annotations
+
+import functools
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from sottac_jax import collectors, learner
+from sottac_jax.drivers import HostDriver, LaneMesh, config_lanes, make_driver
+from sottac_jax.run import seed_lanes
+
+
+def _median_time(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # compiles
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def phase_seconds(config, repeats: int = 5, devices=None) -> dict[str, float]:
+    """Median seconds of one iteration's ``rollout``, ``critic``, ``actor`` and ``update`` (all lanes)."""
+    mesh = LaneMesh(devices)
+    seeds = seed_lanes(config.seeds)
+    lanes = config_lanes(config, seeds).pad(mesh.width(len(seeds)))
+    driver = make_driver(config, mesh)
+    spec = driver.spec
+    try:
+        driver.compile(lanes)
+        state = driver.init(lanes)
+        if isinstance(driver, HostDriver):
+            def rollout():
+                return driver.rollout(state)[1].reward
+            _, traj, ep = driver.rollout(state)
+            ls, hp = state.learner, state.hparams
+        else:
+            env = driver.env
+
+            def lane_rollout(s):
+                return collectors.scan_rollout(spec, s.hparams, env, s.learner, s.env, s.learner.key)
+
+            rollout_fn = mesh.jit(jax.vmap(lane_rollout), (True,))
+
+            def rollout():
+                return rollout_fn(state)[1].reward
+            _, traj, ep = rollout_fn(state)
+            ls, hp = state.learner, state.hparams
+        critic_fn = mesh.jit(jax.vmap(lambda h, s, t: learner.critic_update(
+            spec, h, s.critic_params, s.critic_opt_state, t, s.key)[2]), (True, True, True))
+        update_fn = mesh.jit(jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True))
+        out = {
+            "rollout_s": _median_time(rollout, repeats),
+            "critic_s": _median_time(lambda: critic_fn(hp, ls, traj), repeats),
+            "update_s": _median_time(lambda: update_fn(hp, ls, traj, ep)[1].critic_loss, repeats),
+        }
+    finally:
+        driver.close()
+    out["actor_s"] = max(out["update_s"] - out["critic_s"], 0.0)
+    out["iteration_s"] = out["rollout_s"] + out["update_s"]
+    out["lanes"] = int(np.asarray(lanes.keys).shape[0])
+    return out
