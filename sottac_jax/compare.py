@@ -242,40 +242,46 @@ def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=N
         plt.close(fig)
 
 
-def plot_runtime(path: Path, result: dict, ax=None):
+def plot_runtime(path: Path, result: dict):
+    """Time per iteration (left) and the benchmark's split of one iteration (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    own = ax is None
-    if own:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    else:
-        axes = ax
-    rows = result["methods"]
-    names = [r["method"] for r in rows]
-    x = np.arange(len(rows))
-    colours = [COLOURS.get(m, "grey") for m in names]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    bars_time(axes[0], result)
+    bars_split(axes[1], result)
+    fig.tight_layout()
+    run_folder.save_figure(fig, path)
+    plt.close(fig)
+
+
+def _bars(ax, result):
+    names = [r["method"] for r in result["methods"]]
+    x = np.arange(len(names))
+    ax.set_xticks(x, names)
+    return result["methods"], x, [COLOURS.get(m, "grey") for m in names]
+
+
+def bars_time(ax, result: dict):
+    rows, x, colours = _bars(ax, result)
     mid = np.array([r["iteration_s"] or 0 for r in rows])
     spread = np.array([[m - (r["iteration_s_q25"] or m) for r, m in zip(rows, mid)],
                        [(r["iteration_s_q75"] or m) - m for r, m in zip(rows, mid)]])
-    axes[0].bar(x, mid, yerr=spread, color=colours, capsize=4)
-    axes[0].set_ylabel("seconds per iteration (all seeds)")
-    axes[0].set_title(f"{result['env']}: training, median and 25–75 % over chunks")
+    ax.bar(x, mid, yerr=spread, color=colours, capsize=4)
+    ax.set_ylabel("seconds per iteration (all seeds)")
+    ax.set_title(f"{result['env']}: training, median and 25–75 % over chunks")
+
+
+def bars_split(ax, result: dict):
+    rows, x, colours = _bars(ax, result)
     bottom = np.zeros(len(rows))
     for phase, hatch in (("rollout_s", ""), ("critic_s", "//"), ("actor_s", "..")):
         values = np.array([r[phase] or 0 for r in rows])
-        axes[1].bar(x, values, bottom=bottom, color=colours, hatch=hatch, edgecolor="black",
-                    label=phase[:-2])
+        ax.bar(x, values, bottom=bottom, color=colours, hatch=hatch, edgecolor="black", label=phase[:-2])
         bottom += values
-    axes[1].set_ylim(0, 1.1 * max(bottom.max(), 1e-9))
-    axes[1].set_title("one iteration, benchmark pass (median)")
-    axes[1].set_ylabel("seconds")
-    axes[1].legend(loc="best")
-    for a in axes:
-        a.set_xticks(x, names)
-    if own:
-        fig.tight_layout()
-        run_folder.save_figure(fig, path)
-        plt.close(fig)
+    ax.set_ylim(0, 1.1 * max(bottom.max(), 1e-9))
+    ax.set_title(f"{result['env']}: one iteration, benchmark pass (median)")
+    ax.set_ylabel("seconds")
+    ax.legend(loc="best")
