@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -28,23 +29,27 @@ def _stats(x: np.ndarray) -> dict:
     return {"mean": float(np.mean(x)), "std": float(np.std(x)), "min": float(np.min(x)), "max": float(np.max(x))}
 
 
-def evaluate_run(out_dir: str | os.PathLike, step: int | None = None, episodes: int = 100, devices=None,
-                 stream: int | None = EVALUATE_STREAM) -> dict:
-    """Evaluate checkpoint ``step`` (default the newest) of the run in ``out_dir``.
+class Saved(NamedTuple):
+    """A run folder's checkpoint, loaded: what evaluation and videos start from."""
 
-    ``stream`` is folded into each lane's evaluation key; ``None`` keeps the
-    key itself, so the final checkpoint with ``final_eval_episodes`` episodes
-    repeats the run's own final evaluation.
+    config: Any
+    grid: dict
+    points: list
+    group: Any
+    lanes: Any
+    mesh: LaneMesh
+    step: int
+    state: Any  # the RunState, host arrays
+    loop: dict
 
-    Returns (and writes as ``evaluation.json``) per lane: its point's swept
-    values, seed, and the mean, std, min and max return of ``episodes``
-    sampled and ``episodes`` greedy episodes. ``ValueError`` for a folder
-    without checkpoints, an unknown ``step``, or a sweep over static
-    hyperparameters (its programs' states are not all kept).
+
+def load_saved(out_dir: str | os.PathLike, step: int | None = None, devices=None) -> Saved:
+    """Checkpoint ``step`` (default the newest) of the run in ``out_dir``.
+
+    ``ValueError`` for a folder without checkpoints, an unknown ``step``, or a
+    sweep over static hyperparameters (its programs' states are not all kept).
     """
     out_dir = Path(out_dir)
-    if not (isinstance(episodes, int) and episodes >= 1):
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     config, grid = load_run(out_dir)
     points = grid_points(config, grid)
     groups = groups_of(points)
@@ -61,22 +66,46 @@ def evaluate_run(out_dir: str | os.PathLike, step: int | None = None, episodes: 
         elif step not in steps:
             raise ValueError(f"no checkpoint {step} in {out_dir}; there are: {', '.join(map(str, steps))}")
         mesh = LaneMesh(devices)
-        group, seeds = groups[0], list(config.seeds)
-        lanes = group_lanes(points, group, seeds, mesh)
+        lanes = group_lanes(points, groups[0], list(config.seeds), mesh)
         driver = make_driver(config, mesh)
         try:
-            saved, loop = checkpointer.restore(step, driver.state_shapes(lanes))
-            if stream is not None:
-                keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(saved.learner.eval_key)
-                saved = saved.replace(learner=saved.learner.replace(eval_key=np.asarray(keys)))
-            state = driver.restore(lanes, saved)
-            returns = np.asarray(driver.episode_returns(state, episodes))
-            iteration = int(np.asarray(saved.learner.iteration).reshape(-1)[0])
-            env_steps = int(np.asarray(saved.learner.env_steps).reshape(-1)[0])
+            state, loop = checkpointer.restore(step, driver.state_shapes(lanes))
         finally:
             driver.close()
     finally:
         checkpointer.close()
+    return Saved(config, grid, points, groups[0], lanes, mesh, step, state, loop)
+
+
+def evaluate_run(out_dir: str | os.PathLike, step: int | None = None, episodes: int = 100, devices=None,
+                 stream: int | None = EVALUATE_STREAM) -> dict:
+    """Evaluate checkpoint ``step`` (default the newest) of the run in ``out_dir``.
+
+    ``stream`` is folded into each lane's evaluation key; ``None`` keeps the
+    key itself, so the final checkpoint with ``final_eval_episodes`` episodes
+    repeats the run's own final evaluation.
+
+    Returns (and writes as ``evaluation.json``) per lane: its point's swept
+    values, seed, and the mean, std, min and max return of ``episodes``
+    sampled and ``episodes`` greedy episodes. ``ValueError`` as ``load_saved``.
+    """
+    out_dir = Path(out_dir)
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    saved = load_saved(out_dir, step, devices)
+    config, grid, points, group, step, loop = saved.config, saved.grid, saved.points, saved.group, saved.step, saved.loop
+    seeds = list(config.seeds)
+    state = saved.state
+    if stream is not None:
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(state.learner.eval_key)
+        state = state.replace(learner=state.learner.replace(eval_key=np.asarray(keys)))
+    driver = make_driver(config, saved.mesh)
+    try:
+        returns = np.asarray(driver.episode_returns(driver.restore(saved.lanes, state), episodes))
+    finally:
+        driver.close()
+    iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
+    env_steps = int(np.asarray(state.learner.env_steps).reshape(-1)[0])
     lanes_out = []
     for lane, (p, s) in enumerate(group_lane_ids(group, seeds)):
         lanes_out.append({**points[p].values, "seed": s, "sampled": _stats(returns[lane, :episodes]),

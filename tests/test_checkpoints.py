@@ -102,6 +102,11 @@ def test_a_brax_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _stop_and_resume(args, tmp_path / "run", ref, chunks=200)
+    from sottac_jax.evaluation import load_saved
+    from sottac_jax.video import record
+
+    video = record(load_saved(tmp_path / "run"), tmp_path / "reacher.gif")  # MuJoCo's renderer, headless
+    assert video["episode_frames"] == [51, 51]  # the reset and 50 steps, per seed
 
 
 def _stop_and_resume(long_args, run: Path, reference: Path, chunks: int):
@@ -229,6 +234,21 @@ def test_evaluate_loads_the_final_state(reference, capsys):
     with pytest.raises(SystemExit) as exc:
         evaluate_cli.main([str(reference), "--checkpoint", "7"])
     assert exc.value.code == 2 and "no checkpoint 7" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        evaluate_cli.main([str(reference), "--video", "x.avi"])
+    assert exc.value.code == 2 and "must end in .gif or .mp4" in capsys.readouterr().err
+
+
+def test_evaluate_records_one_greedy_episode_per_seed(reference, tmp_path, capsys):
+    from PIL import Image
+
+    video = tmp_path / "cartpole.gif"
+    assert evaluate_cli.main([str(reference), "--episodes", "2", "--video", str(video)]) == 0
+    out = capsys.readouterr().out
+    lengths = [int(n) for n in out.split("per seed (")[1].split(" frames)")[0].split(", ")]
+    assert len(lengths) == 2 and all(2 <= n <= 501 for n in lengths)  # reset frame + at most 500 steps
+    with Image.open(video) as gif:
+        assert gif.size == (600, 400) and gif.n_frames > 1  # gymnasium's CartPole drawing
 
 
 def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_path):

@@ -313,6 +313,11 @@ def test_resume_restores_the_learners_and_restarts_the_envs(tmp_path, monkeypatc
     assert [r for r in rows["short"] if int(r["iteration"]) < 2] == before
     after = lambda name: [r["critic_loss"] for r in rows[name] if int(r["iteration"]) >= 2]  # noqa: E731
     assert after("short") != after("long")  # new episodes from the resume on
+    from sottac_jax.evaluation import load_saved
+    from sottac_jax.video import record
+
+    video = record(load_saved(long), tmp_path / "cartpole.mp4")  # the gymnasium env's own rgb_array frames
+    assert len(video["episode_frames"]) == 2 and (tmp_path / "cartpole.mp4").stat().st_size > 1000
 
 
 def test_worker_processes_import_no_jax(short_lander):
