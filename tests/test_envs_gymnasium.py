@@ -8,7 +8,6 @@ mismatch. Drivers are shared per module: each new one compiles.
 
 from __future__ import annotations
 
-import dataclasses
 
 import gymnasium as gym
 import jax
