@@ -149,6 +149,8 @@ def _md(value, digits: int = 1) -> str:
         return " / ".join("–" if v is None else f"{v:,}" for v in value)
     if isinstance(value, str):
         return value
+    if isinstance(value, int):  # counts and env steps
+        return f"{value:,}"
     return f"{value:,.{digits}f}" if abs(value) >= 1e-3 or value == 0 else f"{value:.2e}"
 
 
