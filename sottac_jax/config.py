@@ -81,17 +81,8 @@ class TrainConfig:
 
     @property
     def actor(self) -> ActorConfig:
-        return ActorConfig(
-            method=self.method,
-            damping=self.damping,
-            solver=self.solver,
-            max_iters=self.max_iters,
-            cg_tol=self.cg_tol,
-            inner_step_size=self.inner_step_size,
-            curvature_filter=self.curvature_filter,
-            lanczos_iters=self.lanczos_iters,
-            q_baseline=self.q_baseline,
-        )
+        """The actor step's config: ``ActorConfig``'s fields, taken from this config by name."""
+        return ActorConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ActorConfig)})
 
     def replace(self, **changes) -> "TrainConfig":
         return dataclasses.replace(self, **changes)

@@ -132,17 +132,9 @@ class LearnerSpec:
         return critics.ValueCritic(obs_dim=self.obs_dim, hidden=self.critic_hidden)
 
     def actor(self, hp: HParams) -> methods.ActorConfig:
-        return methods.ActorConfig(
-            method=self.method,
-            damping=hp.damping,
-            solver=self.solver,
-            max_iters=self.max_iters,
-            cg_tol=hp.cg_tol,
-            inner_step_size=hp.inner_step_size,
-            curvature_filter=self.curvature_filter,
-            lanczos_iters=self.lanczos_iters,
-            q_baseline=self.q_baseline,
-        )
+        """``ActorConfig``'s fields by name: the traced ones (``TRACED``) from ``hp``, the rest static."""
+        fields = (f.name for f in dataclasses.fields(methods.ActorConfig))
+        return methods.ActorConfig(**{n: getattr(hp if n in TRACED else self, n) for n in fields})
 
 
 class RunningStats(NamedTuple):
@@ -380,12 +372,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         episode_length=episode_length,
         episodes=ep.count,
         critic_loss=critic_loss,
-        grad_norm=info.grad_norm,
-        step_norm=info.step_norm,
-        rejected=info.rejected,
-        solver_iterations=info.solver_iterations,
-        solver_residual=info.solver_residual,
-        curvature=info.curvature,
+        **info._asdict(),  # the actor step's diagnostics, under their own names
         entropy=entropy,
         actor_lr=jnp.asarray(actor_lr, jnp.float32),
         finite=_all_finite((policy_params, critic_params)),

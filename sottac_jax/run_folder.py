@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-STATUSES = ("running", "interrupted", "complete", "nonfinite")
 RESUMABLE = ("running", "interrupted")
 
 
