@@ -20,15 +20,15 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from sottac_jax.methods import METHODS
+from sottac_jax.methods import METHODS, PAPER_METHODS
 
 PROG = "python -m experiments.compare"
 
 
 def build_parser(argv=None):
     parser = cli.build_parser(PROG, __doc__.split("\n\n")[0], argv)
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
-                        help=f"methods to compare, each at its (env, method) defaults (default: {' '.join(METHODS)})")
+    parser.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), metavar="METHOD",
+                        help=f"methods to compare, each at its (env, method) defaults (default: {' '.join(PAPER_METHODS)}; also {' '.join(m for m in METHODS if m not in PAPER_METHODS)})")
     parser.add_argument("--phase-repeats", type=int, default=5,
                         help="timed repeats of each phase in the runtime benchmark (default 5)")
     return parser

@@ -48,7 +48,7 @@ def grid_configs(args) -> dict[str, dict]:
     """``{env: {method: TrainConfig}}``; ``ValueError`` for bad input."""
     from sottac_jax.config import PAPER_SEEDS
     from sottac_jax.defaults import default_config
-    from sottac_jax.methods import METHODS
+    from sottac_jax.methods import PAPER_METHODS
 
     unknown = [e for e in args.envs if e not in ENVS]
     if unknown:
@@ -63,7 +63,7 @@ def grid_configs(args) -> dict[str, dict]:
     out = {}
     for env in args.envs:
         out[env] = {}
-        for method in METHODS:
+        for method in PAPER_METHODS:
             base = default_config(env, method)
             steps = 1 if args.quick else max(1, round(base.total_steps * args.budget_scale))
             out[env][method] = base.replace(seeds=seeds, total_steps=steps).validate()

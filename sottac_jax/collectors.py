@@ -63,7 +63,7 @@ def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
                  key: chex.PRNGKey) -> tuple[EnvCarry, Transition, EpisodeStats]:
     """``rollout_steps`` steps of ``num_envs`` envs from ``carry`` with ``state``'s policy."""
     horizon, n = spec.rollout_steps, spec.num_envs
-    policy = spec.policy(hp)
+    policy = spec.make_policy(hp)
     # All of the rollout's randomness is drawn here, [T, N, ...] at once: on
     # XLA:CPU one small draw per step inside the loop cost about as much as
     # the environments themselves.
@@ -108,7 +108,7 @@ def scan_episode_returns(spec: LearnerSpec, hp: HParams, env, state, num_episode
     ``max_episode_steps``; the loop stops when every episode has ended.
     The keys depend only on the lane's ``eval_key`` and iteration.
     """
-    policy = spec.policy(hp)
+    policy = spec.make_policy(hp)
     key = jax.random.fold_in(state.eval_key, state.iteration)
     k_reset, k_noise, k_env = jax.random.split(key, 3)
     n, steps = 2 * num_episodes, env.max_episode_steps
@@ -189,13 +189,13 @@ class HostCollector:
 
         def act(hp, view, obs, step_key):
             k_act, _ = jax.random.split(step_key)
-            policy = spec.policy(hp)
+            policy = spec.make_policy(hp)
             return learner.act(spec, hp, view, obs, policy.noise(k_act, (obs.shape[0],)))
 
         def eval_act(hp, view, eval_key, iteration, t, obs, num_episodes: int):
             """``obs [2E, obs_dim]``: the first ``E`` act by sampling, the rest greedily."""
             key = jax.random.fold_in(jax.random.fold_in(eval_key, iteration), t)
-            policy = spec.policy(hp)
+            policy = spec.make_policy(hp)
             noise = policy.noise(key, (num_episodes,))
             noise = jnp.concatenate([noise, jnp.zeros_like(noise)])
             return learner.eval_actions(spec, hp, view, obs, noise, num_episodes)

@@ -32,7 +32,8 @@ from sottac_jax.config import TrainConfig
 from sottac_jax.run import RunOptions, load_run, resume, run_experiment
 
 # The paper's colours (its Figure 1).
-COLOURS = {"vanilla": "tab:blue", "npg": "tab:green", "acgn1": "tab:red", "acgn2": "tab:orange"}
+COLOURS = {"vanilla": "tab:blue", "npg": "tab:green", "acgn1": "tab:red", "acgn2": "tab:orange",
+           "trpo": "tab:purple", "ppo": "tab:brown"}
 BASELINE = "vanilla"
 COLUMNS = ("method", "seeds", "final_mean", "final_std", "final_median", "final_iqm", "iqm_ci_low", "iqm_ci_high",
            "final_worst", "mean_curve_steps_to_threshold", "steps_to_threshold", "probability_of_improvement",

@@ -12,7 +12,7 @@ import math
 from typing import Any
 
 from sottac_jax.methods import METHODS, ActorConfig
-from sottac_jax.policies import validate_std
+from sottac_jax.policies import POLICIES, validate_std
 
 SCHEDULES = ("constant", "linear")
 PAPER_SEEDS = (42, 100, 2026, 777, 1234)
@@ -48,13 +48,33 @@ class TrainConfig:
     )
     lanczos_iters: int = _field(8, "Lanczos steps when curvature_filter = lanczos")
     q_baseline: str = _field("batch_min", "ACGN2 Q weights: none, or batch_min (shift so the batch minimum is 0)")
+    gae_lambda: float = _field(0.0, "GAE lambda of the actor's advantages and Q weights (0: TD(0), the paper's)")
+    normalize_advantages: bool = _field(
+        False, "standardise the actor's advantages over the batch (over each minibatch for ppo)"
+    )
+    max_kl: float = _field(
+        0.0, "trust-region step: scale the direction so that 1/2 d'Fd = max_kl (0: the fixed step actor_lr)"
+    )
+    line_search: bool = _field(
+        False, "with max_kl: backtrack (x0.8) until the surrogate improves and the KL is <= 1.5 max_kl"
+    )
+    max_backtracks: int = _field(10, "line search: candidate steps tried (full step, then x0.8 each)")
+    clip_eps: float = _field(0.2, "ppo: clip range epsilon of the probability ratio")
+    entropy_coef: float = _field(0.0, "ppo: weight of the entropy bonus")
+    actor_epochs: int = _field(10, "ppo: passes over each batch")
+    actor_minibatches: int = _field(32, "ppo: minibatches per pass (must divide the batch)")
+    max_grad_norm: float = _field(0.5, "ppo: clip the actor gradient's global norm to this")
     critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)")
     critic_epochs: int = _field(10, "critic TD(0) passes over each batch, before the actor step")
     critic_minibatches: int = _field(
         1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env"
     )
     critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
-    policy_hidden: tuple[int, ...] = _field((64, 64), "Gaussian MLP policy widths (continuous actions)")
+    policy: str = _field(
+        "auto", "policy: auto (linear softmax for discrete actions, Gaussian MLP for continuous: the paper's), "
+        "linear (discrete only) or mlp (softmax MLP for discrete actions)"
+    )
+    policy_hidden: tuple[int, ...] = _field((64, 64), "MLP policy widths (Gaussian, or softmax with --policy mlp)")
     std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation")
     std_max: float = _field(1.0, "Gaussian policy: upper clip of the standard deviation")
     init_std: float = _field(0.5, "Gaussian policy: initial standard deviation")
@@ -78,6 +98,17 @@ class TrainConfig:
     @property
     def num_chunks(self) -> int:
         return self.num_iterations // self.iterations_per_chunk
+
+    @property
+    def gae(self) -> bool:
+        """Whether the advantages are GAE's (static): at ``gae_lambda = 0`` the learner
+        computes TD(0) directly, in the program the paper's methods have always run."""
+        return self.gae_lambda > 0
+
+    @property
+    def trust_region(self) -> bool:
+        """Whether the actor's step is scaled to ``max_kl`` (static: it selects the program)."""
+        return self.max_kl > 0
 
     @property
     def actor(self) -> ActorConfig:
@@ -110,6 +141,9 @@ class TrainConfig:
             "critic_epochs",
             "critic_minibatches",
             "iterations_per_chunk",
+            "max_backtracks",
+            "actor_epochs",
+            "actor_minibatches",
             "eval_every",
             "eval_episodes",
             "final_eval_episodes",
@@ -127,6 +161,22 @@ class TrainConfig:
             )
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"gae_lambda must lie in [0, 1] (0: TD(0)), got {self.gae_lambda}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown policy {self.policy!r}; valid: {', '.join(POLICIES)}")
+        if self.method == "ppo":
+            if self.batch_size % self.actor_minibatches:
+                raise ValueError(
+                    f"actor_minibatches ({self.actor_minibatches}) must divide the batch "
+                    f"(num_envs x rollout_steps = {self.batch_size})"
+                )
+            for name in ("clip_eps", "max_grad_norm"):
+                value = getattr(self, name)
+                if not (math.isfinite(value) and value > 0):
+                    raise ValueError(f"{name} must be a positive finite number, got {value}")
+            if not (math.isfinite(self.entropy_coef) and self.entropy_coef >= 0):
+                raise ValueError(f"entropy_coef must be >= 0, got {self.entropy_coef}")
         for name in ("actor_lr", "critic_lr", "reward_scale"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

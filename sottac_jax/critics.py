@@ -7,6 +7,9 @@ Estimators are written for flat batches of transitions (``[N]`` or
     Â_t      = target_t − V(s_t)                           (paper §2.1)
     Q̂_t      = target_t
 
+or, with GAE (``lambda_returns``), ``Q̂_t = G^λ_t`` and ``Â_t = G^λ_t − V(s_t)``,
+which is TD(0) exactly at λ = 0.
+
 ``s_{t+1}`` must be the true next observation: on a truncated step it is the
 final observation of the episode (not the reset one), and the target
 bootstraps through it; on a terminated step it does not bootstrap.
@@ -103,4 +106,66 @@ def estimates(
     """``V(s_t)``, ``Q̂_t = target_t`` and ``Â_t = Q̂_t − V(s_t)``; gradients stopped."""
     v_t = critic.apply(params, obs_t)
     q_t = td_targets(r_t, terminated_t, critic.apply(params, obs_tp1), gamma)
+    return jax.lax.stop_gradient(ValueEstimates(v_t=v_t, q_t=q_t, advantages=q_t - v_t))
+
+
+def lambda_returns(
+    r_t: chex.Array,
+    terminated_t: chex.Array,
+    truncated_t: chex.Array,
+    v_tp1: chex.Array,
+    gamma: chex.Numeric,
+    lambda_: chex.Numeric,
+) -> chex.Array:
+    """λ-returns ``G^λ_t`` of a rollout, all ``[T, N]`` (time first).
+
+        G^λ_t = r_t + γ (1 − terminated_t) [V(s_{t+1}) + λ c_t (G^λ_{t+1} − V(s_{t+1}))]
+
+    with ``c_t = 0`` where the episode ended at ``t`` (terminated or
+    truncated: ``G^λ_{t+1}`` belongs to the next episode) and at the
+    rollout's last step (nothing follows it), 1 otherwise. Then
+    ``G^λ_t − V(s_t)`` is GAE(γ, λ) (Schulman et al. 2016, "High-Dimensional
+    Continuous Control Using Generalized Advantage Estimation", eq. 16), and
+    at ``λ = 0`` ``G^λ_t`` is exactly ``td_targets``: the bracket is
+    ``V(s_{t+1}) + 0``.
+    """
+    chex.assert_rank([r_t, terminated_t, truncated_t, v_tp1], 2)
+    chex.assert_equal_shape([r_t, terminated_t, truncated_t, v_tp1])
+    dtype = r_t.dtype
+    not_term = 1.0 - terminated_t.astype(dtype)
+    carries = 1.0 - (terminated_t | truncated_t).astype(dtype)
+    carries = carries.at[-1].set(0.0)
+
+    def backward(g_tp1, xs):
+        r, nt, c, v = xs
+        g = r + gamma * nt * (v + lambda_ * c * (g_tp1 - v))
+        return g, g
+
+    _, g = jax.lax.scan(backward, jnp.zeros_like(r_t[0]), (r_t, not_term, carries, v_tp1), reverse=True)
+    return g
+
+
+def gae_estimates(
+    critic: ValueCritic,
+    params: Params,
+    obs_t: chex.Array,
+    r_t: chex.Array,
+    terminated_t: chex.Array,
+    truncated_t: chex.Array,
+    obs_tp1: chex.Array,
+    gamma: chex.Numeric,
+    lambda_: chex.Numeric,
+) -> ValueEstimates:
+    """``estimates`` with GAE(γ, λ) over a rollout: ``Q̂_t = G^λ_t``, ``Â_t = G^λ_t − V(s_t)``.
+
+    ``obs_t``, ``obs_tp1 [T, N, obs_dim]``; the rest ``[T, N]``; results
+    ``[T·N]``, flattened time-major as the actor's batch is. The critic is
+    applied to the flattened observations, so that at λ = 0 every value is
+    the bit of ``estimates``'s on the same batch.
+    """
+    chex.assert_rank([obs_t, obs_tp1], 3)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    v_t = critic.apply(params, flat(obs_t))
+    v_tp1 = critic.apply(params, flat(obs_tp1)).reshape(r_t.shape)
+    q_t = flat(lambda_returns(r_t, terminated_t, truncated_t, v_tp1, gamma, lambda_))
     return jax.lax.stop_gradient(ValueEstimates(v_t=v_t, q_t=q_t, advantages=q_t - v_t))

@@ -119,6 +119,26 @@ ENV_DEFAULTS: dict[str, dict] = {
     ),
 }
 
+# What defines the published algorithms, on every env (under the (env, method)
+# overrides): TRPO as Tianshou's mujoco_trpo.py and Schulman et al. (KL bound
+# 0.01, CG damping 0.1, GAE 0.95, advantages standardised over the batch,
+# backtracking); PPO as CleanRL's ppo_continuous_action.py (Adam 3e-4 decayed
+# to 0, clip 0.2, 10 epochs of 32 minibatches, gradient norm 0.5, GAE 0.95,
+# advantages standardised per minibatch).
+METHOD_DEFAULTS: dict[str, dict] = {
+    "trpo": dict(damping=0.1, max_kl=0.01, line_search=True, gae_lambda=0.95, normalize_advantages=True),
+    "ppo": dict(
+        actor_lr=3e-4,
+        actor_schedule="linear",
+        gae_lambda=0.95,
+        normalize_advantages=True,
+        clip_eps=0.2,
+        actor_epochs=10,
+        actor_minibatches=32,
+        max_grad_norm=0.5,
+    ),
+}
+
 # Method defaults for environments without tuned values.
 METHOD_FALLBACKS: dict[str, dict] = {
     "acgn2": dict(actor_lr=1.0, damping=-1.0),
@@ -130,11 +150,13 @@ METHOD_FALLBACKS: dict[str, dict] = {
 
 def default_overrides(env: str, method: str) -> dict:
     """The merged overrides for ``(env, method)``: the registry's ACGN2 Q shift,
-    then the env's shared values, then the (env, method) ones."""
+    then the env's shared values, then the method's definition, then the
+    (env, method) ones."""
     from sottac_jax import envs
 
     out = {"q_baseline": envs.get_spec(env).q_baseline} if method == "acgn2" else {}
     out.update(ENV_DEFAULTS.get(env, {}))
+    out.update(METHOD_DEFAULTS.get(method, {}))
     out.update(DEFAULTS.get((env, method), METHOD_FALLBACKS.get(method, {})))
     return out
 

@@ -16,9 +16,11 @@ iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
 
 1. critic first, on the fast timescale: ``critic_epochs`` Adam passes of
    semi-gradient TD(0) over the batch;
-2. one actor step (``sottac_jax.methods.actor_step``) with the updated
-   critic's ``Â`` and ``Q̂``, so that the critic is quasi-static during it
-   (the two-timescale argument that drops ``H12``, paper §3.3).
+2. one actor step (``sottac_jax.methods.actor_step``; PPO's epochs,
+   ``sottac_jax.ppo.ppo_step``) with the updated critic's ``Â`` and ``Q̂``
+   (TD(0), or GAE with ``gae_lambda > 0``), so that the critic is
+   quasi-static during it (the two-timescale argument that drops ``H12``,
+   paper §3.3).
 
 Observations are normalised (when ``normalize_obs``) with the statistics of
 earlier batches only; this batch is merged into them after the step.
@@ -36,10 +38,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sottac_jax import critics, methods
+from sottac_jax import critics, methods, ppo
 from sottac_jax.envs.base import ActionSpace
 from sottac_jax.episodes import EpisodeStats, Transition
-from sottac_jax.policies import GaussianMLP, LinearSoftmax
+from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP
 
 Params = Any
 
@@ -48,7 +50,9 @@ class HParams(NamedTuple):
     """The traced hyperparameters of one lane (float32 scalars; ``[L]`` stacked).
 
     ``actor_lr`` is the initial value of the actor's schedule; ``damping`` is
-    λ (< 0, acgn1/acgn2) or δ (> 0, npg).
+    λ (< 0, acgn1/acgn2) or δ (> 0, npg, trpo); ``max_kl`` is the
+    trust-region bound (whether there is one is static); ``clip_eps`` and
+    ``entropy_coef`` are PPO's.
     """
 
     actor_lr: chex.Array
@@ -61,6 +65,10 @@ class HParams(NamedTuple):
     std_max: chex.Array
     cg_tol: chex.Array
     inner_step_size: chex.Array
+    gae_lambda: chex.Array
+    max_kl: chex.Array
+    clip_eps: chex.Array
+    entropy_coef: chex.Array
 
     @classmethod
     def from_config(cls, config) -> "HParams":
@@ -88,7 +96,16 @@ class LearnerSpec:
     curvature_filter: str
     lanczos_iters: int
     q_baseline: str
+    gae: bool
+    trust_region: bool
+    line_search: bool
+    max_backtracks: int
+    normalize_advantages: bool
+    actor_epochs: int
+    actor_minibatches: int
+    max_grad_norm: float
     critic_hidden: tuple[int, ...]
+    policy: str
     policy_hidden: tuple[int, ...]
     num_envs: int
     rollout_steps: int
@@ -106,15 +123,21 @@ class LearnerSpec:
         values = {name: getattr(config, name) for name in names}
         values["critic_hidden"] = tuple(config.critic_hidden)
         values["policy_hidden"] = tuple(config.policy_hidden)
+        if config.policy == "linear" and not env.action_space.discrete:
+            raise ValueError(f"policy linear is the linear softmax, for discrete actions; {config.env} has "
+                             "continuous actions: use policy auto or mlp (the Gaussian MLP)")
         return cls(obs_dim=env.obs_dim, action_space=env.action_space, **values)
 
     @property
     def batch_size(self) -> int:
         return self.num_envs * self.rollout_steps
 
-    def policy(self, hp: HParams | None = None):
-        """Linear softmax for discrete actions (paper §4.1), Gaussian MLP otherwise (§4.2)."""
+    def make_policy(self, hp: HParams | None = None):
+        """Discrete actions: the linear softmax (paper §4.1), or the softmax MLP with
+        ``policy = "mlp"``; continuous: the Gaussian MLP (§4.2)."""
         space = self.action_space
+        if space.discrete and self.policy == "mlp":
+            return SoftmaxMLP(obs_dim=self.obs_dim, num_actions=space.num_actions, hidden=self.policy_hidden)
         if space.discrete:
             return LinearSoftmax(obs_dim=self.obs_dim, num_actions=space.num_actions)
         std = {} if hp is None else dict(std_min=hp.std_min, std_max=hp.std_max, init_std=hp.init_std)
@@ -173,6 +196,9 @@ def normalize(stats: RunningStats, obs: chex.Array) -> chex.Array:
 class LearnerState:
     """What one lane's learner carries between iterations (a pytree, stacked over lanes).
 
+    ``actor_opt_state`` is PPO's Adam state, and empty (``()``) for the
+    methods that take one step per batch.
+
     ``mean_return`` / ``episode_length`` are the latest iteration's training
     episodes (carried over iterations in which none completed).
     """
@@ -180,6 +206,7 @@ class LearnerState:
     policy_params: Params
     critic_params: Params
     critic_opt_state: Any
+    actor_opt_state: Any
     obs_stats: RunningStats
     key: chex.PRNGKey
     eval_key: chex.PRNGKey
@@ -201,7 +228,9 @@ class IterationMetrics(NamedTuple):
 
     ``solver_iterations`` / ``solver_residual`` are CG's iterations and
     residual norm, or the inner iteration's count and residual, whichever
-    solver ran (0 for vanilla). ``finite`` is whether the parameters are.
+    solver ran (0 for vanilla; PPO's Adam steps). ``step_scale`` and ``kl``
+    are the actor step's (``ActorInfo``). ``finite`` is whether the
+    parameters are.
     """
 
     env_steps: chex.Array
@@ -215,6 +244,8 @@ class IterationMetrics(NamedTuple):
     solver_iterations: chex.Array
     solver_residual: chex.Array
     curvature: chex.Array
+    step_scale: chex.Array
+    kl: chex.Array
     entropy: chex.Array
     actor_lr: chex.Array
     finite: chex.Array
@@ -239,10 +270,13 @@ def init(spec: LearnerSpec, hp: HParams, key: chex.PRNGKey) -> LearnerState:
     on how the batches are collected."""
     k_pi, k_v, _, k_run, k_eval = jax.random.split(key, 5)
     critic_params = spec.critic.init(k_v)
+    policy_params = spec.make_policy(hp).init(k_pi)
+    actor_opt_state = ppo.actor_optimizer(spec.max_grad_norm).init(policy_params) if spec.method == "ppo" else ()
     return LearnerState(
-        policy_params=spec.policy(hp).init(k_pi),
+        policy_params=policy_params,
         critic_params=critic_params,
         critic_opt_state=_critic_optimizer(hp).init(critic_params),
+        actor_opt_state=actor_opt_state,
         obs_stats=init_stats(spec.obs_dim),
         key=k_run,
         eval_key=k_eval,
@@ -261,7 +295,7 @@ def normalize_obs(spec: LearnerSpec, state, obs: chex.Array) -> chex.Array:
 def act(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: chex.Array) -> chex.Array:
     """Sampled actions ``[N, ...]`` for raw ``obs [N, obs_dim]`` and the policy's
     ``noise [N, ...]``; ``state`` is a ``LearnerState`` or a ``PolicyView``."""
-    sample = jax.vmap(spec.policy(hp).sample_from_noise, in_axes=(None, 0, 0))
+    sample = jax.vmap(spec.make_policy(hp).sample_from_noise, in_axes=(None, 0, 0))
     return sample(state.policy_params, normalize_obs(spec, state, obs), noise)
 
 
@@ -269,7 +303,7 @@ def eval_actions(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: 
                  num_sampled: int) -> chex.Array:
     """Evaluation's mix: the first ``num_sampled`` of ``obs [n, obs_dim]`` act by
     sampling (with ``noise [n, ...]``), the rest greedily (the policy's mode)."""
-    policy = spec.policy(hp)
+    policy = spec.make_policy(hp)
     x = normalize_obs(spec, state, obs)
     sampled = jax.vmap(policy.sample_from_noise, in_axes=(None, 0, 0))(state.policy_params, x, noise)
     modes = jax.vmap(policy.mode, in_axes=(None, 0))(state.policy_params, x).astype(sampled.dtype)
@@ -326,7 +360,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
     """Critic then actor on one batch ``traj [T, N, ...]`` of raw observations;
     ``ep`` holds the training episodes that ended in it."""
     key, k_critic = jax.random.split(state.key)
-    policy = spec.policy(hp)
+    policy = spec.make_policy(hp)
     raw_obs = traj.obs.reshape((-1, traj.obs.shape[-1]))
     traj = traj._replace(
         obs=normalize_obs(spec, state, traj.obs),
@@ -337,17 +371,35 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic
     )
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
-    est = critics.estimates(spec.critic, critic_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
-                            hp.gamma)
+    if spec.gae:
+        est = critics.gae_estimates(spec.critic, critic_params, traj.obs, traj.reward, traj.terminated,
+                                    traj.truncated, traj.next_obs, hp.gamma, hp.gae_lambda)
+    else:
+        est = critics.estimates(spec.critic, critic_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
+                                hp.gamma)
     if spec.occupancy_weight:
         occupancy = jnp.power(hp.gamma, flat.time_index.astype(jnp.float32))
     else:
         occupancy = jnp.ones_like(flat.reward)
+    advantages = est.advantages
+    if spec.normalize_advantages and spec.method != "ppo":  # ppo standardises each minibatch
+        advantages = ppo.standardize(advantages)
     batch = methods.ActorBatch(
-        obs=flat.obs, actions=flat.action, advantages=est.advantages, q_values=est.q_t, occupancy=occupancy
+        obs=flat.obs, actions=flat.action, advantages=advantages, q_values=est.q_t, occupancy=occupancy
     )
     actor_lr = actor_step_size(spec, hp, state.iteration)
-    policy_params, info = methods.actor_step(spec.actor(hp), policy.log_prob, state.policy_params, batch, actor_lr)
+    actor_opt_state = state.actor_opt_state
+    if spec.method == "ppo":
+        key, k_actor = jax.random.split(key)
+        policy_params, actor_opt_state, info = ppo.ppo_step(
+            policy, state.policy_params, actor_opt_state, batch, k_actor, actor_lr, hp.clip_eps, hp.entropy_coef,
+            epochs=spec.actor_epochs, minibatches=spec.actor_minibatches, max_grad_norm=spec.max_grad_norm,
+            normalize_advantages=spec.normalize_advantages,
+        )
+    else:
+        policy_params, info = methods.actor_step(
+            spec.actor(hp), policy.log_prob, state.policy_params, batch, actor_lr, kl=policy.kl
+        )
     entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(state.policy_params, flat.obs))
     obs_stats = update_stats(state.obs_stats, raw_obs) if spec.normalize_obs else state.obs_stats
 
@@ -359,6 +411,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         policy_params=policy_params,
         critic_params=critic_params,
         critic_opt_state=critic_opt_state,
+        actor_opt_state=actor_opt_state,
         obs_stats=obs_stats,
         key=key,
         iteration=state.iteration + 1,

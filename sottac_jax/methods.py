@@ -1,4 +1,4 @@
-"""The four actor-step rules behind one code path.
+"""The curvature methods' actor step, behind one code path.
 
 Every method takes the policy-gradient estimate ``g = mean_i ρ_i Â_i ∇log π_i``
 and, except ``vanilla``, maximises the damped local model (paper eq. 9)
@@ -15,12 +15,20 @@ Fisher's sign flipped). The methods differ only in the curvature operator:
 | npg     | Fisher F  | ``ρ``                                 |
 | acgn1   | A1 + A2   | ``ρ Â``                               |
 | acgn2   | H2        | ``ρ Q̂`` (optionally shifted ≥ 0)      |
+| trpo    | Fisher F  | ``ρ``, with the trust-region step     |
 
 A solve whose damped curvature is not negative definite (CG met
 ``pᵀAp ≤ 0``, the inner iteration's Rayleigh quotient is not positive, or the
 optional Lanczos check finds ``λ_min(A) ≤ 0``), or that is not finite, is
 rejected: the step falls back to the first-order step ``g / |λ|`` (the
 model's maximiser with the curvature dropped) and ``rejected`` is set.
+
+The step rule is orthogonal to the direction: the paper's fixed step
+``θ + αΔ``, or (``max_kl > 0``) the trust-region step of
+``sottac_jax.trust_region``, ``Δ`` scaled so that ``½ΔᵀFΔ = δ``, optionally
+with TRPO's backtracking line search. ``trpo`` is NPG's direction with both.
+``ppo`` takes no such step (``sottac_jax.ppo``); it is listed here so that
+every method is validated in one place.
 """
 
 from __future__ import annotations
@@ -32,11 +40,14 @@ import chex
 import jax.numpy as jnp
 import optax
 
-from sottac_jax import curvature, solvers
+from sottac_jax import curvature, solvers, trust_region
 
 Params = Any
 
-METHODS = ("vanilla", "npg", "acgn1", "acgn2")
+PAPER_METHODS = ("vanilla", "npg", "acgn1", "acgn2")
+DIRECTION_METHODS = PAPER_METHODS + ("trpo",)
+METHODS = DIRECTION_METHODS + ("ppo",)
+FISHER_METHODS = ("npg", "trpo")
 SOLVERS = ("cg", "inner")
 CURVATURE_FILTERS = ("solver", "lanczos")
 Q_BASELINES = ("none", "batch_min")
@@ -47,8 +58,10 @@ class ActorConfig:
     """Static choices of the actor step.
 
     ``damping`` is λ of ``H̃ + λI`` and must be negative for ``acgn1`` and
-    ``acgn2``; for ``npg`` it is δ of ``F + δI`` and must be positive; it is
-    unused by ``vanilla``. ``max_iters`` bounds CG iterations or is the
+    ``acgn2``; for ``npg`` and ``trpo`` it is δ of ``F + δI`` and must be
+    positive; it is unused by ``vanilla``. ``trust_region`` (static) says
+    whether the step is scaled to ``max_kl`` (which may be traced) rather
+    than taken as ``α Δ``; ``line_search`` adds TRPO's backtracking. ``max_iters`` bounds CG iterations or is the
     inner iteration's count. ``q_baseline = "batch_min"`` subtracts the batch
     minimum from ACGN2's Q weights so that they are non-negative (and H2 NSD)
     without changing the rewards of the task.
@@ -63,6 +76,10 @@ class ActorConfig:
     curvature_filter: str = "solver"
     lanczos_iters: int = 8
     q_baseline: str = "batch_min"
+    trust_region: bool = False
+    max_kl: float = 0.0
+    line_search: bool = False
+    max_backtracks: int = 10
 
     def validate(self) -> "ActorConfig":
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
@@ -81,12 +98,23 @@ class ActorConfig:
                 f"{self.method} needs damping λ < 0 (the model gᵀΔ + ½Δᵀ(H̃ + λI)Δ is maximised, "
                 f"so H̃ + λI must be negative definite); got damping={self.damping}"
             )
-        if self.method == "npg" and not self.damping > 0:
+        if self.method in FISHER_METHODS and not self.damping > 0:
             raise ValueError(
-                f"npg needs damping δ > 0 (the step is (F + δI)⁻¹g and F + δI must be positive "
+                f"{self.method} needs damping δ > 0 (the step is (F + δI)⁻¹g and F + δI must be positive "
                 f"definite); got damping={self.damping}"
             )
-        for name in ("max_iters", "lanczos_iters"):
+        if not (self.max_kl >= 0 and self.max_kl < float("inf")):
+            raise ValueError(f"max_kl must be >= 0 (0: the fixed step α), got {self.max_kl}")
+        if self.trust_region != (self.max_kl > 0):
+            raise ValueError(f"trust_region={self.trust_region} disagrees with max_kl={self.max_kl}")
+        if self.method == "trpo" and not self.trust_region:
+            raise ValueError("trpo steps to the KL bound: give max_kl > 0 (the published value is 0.01)")
+        if self.method == "ppo" and (self.trust_region or self.line_search):
+            raise ValueError("ppo takes Adam steps on its clipped surrogate: max_kl and line_search apply to "
+                             f"{', '.join(DIRECTION_METHODS)}")
+        if self.line_search and not self.trust_region:
+            raise ValueError("line_search backtracks from the trust-region step: give max_kl > 0 with it")
+        for name in ("max_iters", "lanczos_iters", "max_backtracks"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -116,7 +144,10 @@ class ActorInfo(NamedTuple):
 
     ``curvature`` is the Rayleigh quotient ``ΔᵀH̃Δ / ‖Δ‖²`` of the solver's
     solution (before the filter) for the undamped curvature (``ΔᵀFΔ/‖Δ‖²``
-    for npg); 0 for vanilla and for a zero solution.
+    for npg); 0 for vanilla and for a zero solution. ``step_scale`` is the
+    multiple of ``Δ`` taken: α, or the trust region's ``β`` times the line
+    search's fraction (0: no step passed it). ``kl`` is the step's exact
+    mean ``KL(π_old ‖ π_new)`` over the batch (0 where no ``kl`` was given).
     """
 
     grad_norm: chex.Array
@@ -125,13 +156,15 @@ class ActorInfo(NamedTuple):
     solver_iterations: chex.Array
     solver_residual: chex.Array
     curvature: chex.Array
+    step_scale: chex.Array
+    kl: chex.Array
 
 
 def curvature_operator(config: ActorConfig, log_prob, params: Params, batch: ActorBatch):
     """The method's ``H̃`` (``F`` for npg) as ``v ↦ H̃ v``; ``None`` for vanilla."""
     if config.method == "vanilla":
         return None
-    if config.method == "npg":
+    if config.method in FISHER_METHODS:
         return curvature.fisher(log_prob, params, batch.obs, batch.actions, batch.occupancy)
     if config.method == "acgn1":
         weights = batch.occupancy * batch.advantages
@@ -148,16 +181,23 @@ def actor_step(
     params: Params,
     batch: ActorBatch,
     step_size: chex.Numeric,
+    kl=None,
 ) -> tuple[Params, ActorInfo]:
-    """``θ ← θ + α Δ`` with the method's ``Δ``.
+    """``θ ← θ + α Δ`` with the method's ``Δ`` (or the trust-region step).
 
-    ``step_size`` α and the config's ``damping``, ``cg_tol`` and
-    ``inner_step_size`` may be traced (one value per lane of a sweep); a
-    config of concrete numbers is validated here, a traced one where its
-    values were chosen (``sottac_jax.config``).
+    ``step_size`` α and the config's ``damping``, ``cg_tol``,
+    ``inner_step_size`` and ``max_kl`` may be traced (one value per lane of a
+    sweep); a config of concrete numbers is validated here, a traced one where
+    its values were chosen (``sottac_jax.config``). ``kl(params_old,
+    params_new, obs) -> []`` is the policy's exact per-state KL; the line
+    search needs it, and with it ``ActorInfo.kl`` is measured.
     """
     if isinstance(config.damping, (int, float)):
         config.validate()
+    if config.method == "ppo":
+        raise ValueError("ppo's step is sottac_jax.ppo.ppo_step, not a curvature direction")
+    if config.line_search and kl is None:
+        raise ValueError("the line search checks the exact KL of each candidate: pass kl=policy.kl")
     g = curvature.policy_gradient(
         log_prob, params, batch.obs, batch.actions, batch.occupancy * batch.advantages
     )
@@ -174,7 +214,7 @@ def actor_step(
     else:
         # A = sign·(C + λI) is positive definite when the filter passes:
         # sign = −1 for the Hessian approximations, +1 for the Fisher.
-        sign = 1.0 if config.method == "npg" else -1.0
+        sign = 1.0 if config.method in FISHER_METHODS else -1.0
         lam = config.damping
 
         def matvec(v):
@@ -197,13 +237,34 @@ def actor_step(
         residual = info.residual_norm
         curv = jnp.where(optax.tree.norm(x) > 0.0, sign * info.rayleigh - lam, 0.0)
 
-    new_params = optax.tree.add_scale(params, step_size, direction)
+    step_kl = None
+    if config.trust_region:
+        quadratic = trust_region.fisher_quadratic(log_prob, params, batch.obs, batch.actions, direction)
+        scale = trust_region.kl_scale(quadratic, config.max_kl)
+        if config.line_search:
+            weights = batch.occupancy * batch.advantages
+            search = trust_region.line_search(
+                lambda p: trust_region.surrogate_gain(log_prob, params, p, batch.obs, batch.actions, weights),
+                lambda p: trust_region.mean_kl(kl, params, p, batch.obs),
+                params,
+                optax.tree.scale(scale, direction),
+                config.max_kl,
+                config.max_backtracks,
+            )
+            scale, step_kl = scale * search.fraction, search.kl
+    else:
+        scale = step_size
+    new_params = optax.tree.add_scale(params, scale, direction)
+    if step_kl is None:
+        step_kl = jnp.zeros((), dtype) if kl is None else trust_region.mean_kl(kl, params, new_params, batch.obs)
     info = ActorInfo(
         grad_norm=grad_norm,
-        step_norm=jnp.abs(step_size) * optax.tree.norm(direction),
+        step_norm=jnp.abs(scale) * optax.tree.norm(direction),
         rejected=rejected,
         solver_iterations=iterations,
         solver_residual=residual,
         curvature=curv.astype(dtype),
+        step_scale=jnp.asarray(scale, dtype),
+        kl=jnp.asarray(step_kl, dtype),
     )
     return new_params, info

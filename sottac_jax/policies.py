@@ -1,4 +1,4 @@
-"""Policies: the paper's linear softmax (Gibbs) policy and a Gaussian MLP.
+"""Policies: the paper's linear softmax (Gibbs) policy, a softmax MLP and a Gaussian MLP.
 
 Every policy is a frozen dataclass of static hyperparameters with pure methods
 
@@ -10,7 +10,8 @@ Every policy is a frozen dataclass of static hyperparameters with pure methods
   (``sample`` is exactly ``sample_from_noise(params, obs, noise(key))``), so
   that a rollout can draw all of its noise in one call before its sequential
   loop rather than one small random draw per step,
-- ``entropy(params, obs) -> []``.
+- ``entropy(params, obs) -> []`` and ``kl(params_old, params_new, obs) -> []``,
+  the exact ``KL(π_old(·|s) ‖ π_new(·|s))`` (the trust-region step's measure).
 
 ``log_prob`` for one sample is what ``sottac_jax.curvature`` differentiates.
 """
@@ -31,31 +32,14 @@ Params = Any
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-@dataclasses.dataclass(frozen=True)
-class LinearSoftmax:
-    """Gibbs policy ``π(a|s) ∝ exp(θ_aᵀ[s; 1])`` (paper §4.1).
+class _Categorical:
+    """A softmax policy over ``num_actions``, given its ``logits(params, obs)``.
 
-    ``params = {"theta": [obs_dim (+1 with bias), num_actions]}``; the paper's
-    one-hot feature ``φ(s, a)`` makes ``φ(s, a)ᵀθ`` exactly column ``a`` of
-    ``[s; 1]ᵀθ``. Initialised at zero (the uniform policy), as the paper.
+    Every method below is written in terms of the logits, so the linear and
+    the MLP softmax policies differ only in how they compute them.
     """
 
-    obs_dim: int
-    num_actions: int
-    bias: bool = True
-
     discrete = True
-
-    def init(self, key: chex.PRNGKey) -> Params:
-        del key
-        rows = self.obs_dim + int(self.bias)
-        return {"theta": jnp.zeros((rows, self.num_actions), jnp.float32)}
-
-    def logits(self, params: Params, obs: chex.Array) -> chex.Array:
-        """``obs [obs_dim] -> logits [num_actions]``."""
-        chex.assert_rank(obs, 1)
-        features = jnp.concatenate([obs, jnp.ones((1,), obs.dtype)]) if self.bias else obs
-        return features @ params["theta"]
 
     def log_prob(self, params: Params, obs: chex.Array, action: chex.Array) -> chex.Array:
         return jax.nn.log_softmax(self.logits(params, obs))[action]
@@ -77,6 +61,76 @@ class LinearSoftmax:
     def entropy(self, params: Params, obs: chex.Array) -> chex.Array:
         logp = jax.nn.log_softmax(self.logits(params, obs))
         return -jnp.sum(jnp.exp(logp) * logp)
+
+    def kl(self, params_old: Params, params_new: Params, obs: chex.Array) -> chex.Array:
+        """``KL(π_old(·|s) ‖ π_new(·|s)) = Σ_a π_old (log π_old − log π_new)`` at one ``obs``."""
+        logp_old = jax.nn.log_softmax(self.logits(params_old, obs))
+        logp_new = jax.nn.log_softmax(self.logits(params_new, obs))
+        return jnp.sum(jnp.exp(logp_old) * (logp_old - logp_new))
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearSoftmax(_Categorical):
+    """Gibbs policy ``π(a|s) ∝ exp(θ_aᵀ[s; 1])`` (paper §4.1).
+
+    ``params = {"theta": [obs_dim (+1 with bias), num_actions]}``; the paper's
+    one-hot feature ``φ(s, a)`` makes ``φ(s, a)ᵀθ`` exactly column ``a`` of
+    ``[s; 1]ᵀθ``. Initialised at zero (the uniform policy), as the paper.
+    """
+
+    obs_dim: int
+    num_actions: int
+    bias: bool = True
+
+    def init(self, key: chex.PRNGKey) -> Params:
+        del key
+        rows = self.obs_dim + int(self.bias)
+        return {"theta": jnp.zeros((rows, self.num_actions), jnp.float32)}
+
+    def logits(self, params: Params, obs: chex.Array) -> chex.Array:
+        """``obs [obs_dim] -> logits [num_actions]``."""
+        chex.assert_rank(obs, 1)
+        features = jnp.concatenate([obs, jnp.ones((1,), obs.dtype)]) if self.bias else obs
+        return features @ params["theta"]
+
+
+class _MLP(nn.Module):
+    """tanh MLP with orthogonal init (gain √2), its last layer scaled by ``out_gain``."""
+
+    hidden: Sequence[int]
+    out_dim: int
+    out_gain: float
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
+        return nn.Dense(self.out_dim, kernel_init=nn.initializers.orthogonal(self.out_gain))(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class SoftmaxMLP(_Categorical):
+    """``π(a|s) = softmax(f_θ(s))_a`` with ``f_θ`` a tanh MLP (``--policy mlp``).
+
+    The last layer starts at 0.01 of an orthogonal init, so the initial
+    policy is close to uniform, like the linear policy's zero start.
+    """
+
+    obs_dim: int
+    num_actions: int
+    hidden: tuple[int, ...] = (64, 64)
+
+    @property
+    def _net(self) -> _MLP:
+        return _MLP(tuple(self.hidden), self.num_actions, 0.01)
+
+    def init(self, key: chex.PRNGKey) -> Params:
+        return self._net.init(key, jnp.zeros((self.obs_dim,), jnp.float32))
+
+    def logits(self, params: Params, obs: chex.Array) -> chex.Array:
+        """``obs [obs_dim] -> logits [num_actions]``."""
+        chex.assert_rank(obs, 1)
+        return self._net.apply(params, obs)
 
 
 class _GaussianTorso(nn.Module):
@@ -183,5 +237,12 @@ class GaussianMLP:
         _, std = self.mean_std(params, obs)
         return jnp.sum(jnp.log(std) + _LOG_SQRT_2PI + 0.5)
 
+    def kl(self, params_old: Params, params_new: Params, obs: chex.Array) -> chex.Array:
+        """``KL(N(μ₀, σ₀²) ‖ N(μ₁, σ₁²))`` at one ``obs``, summed over action dimensions."""
+        mu0, std0 = self.mean_std(params_old, obs)
+        mu1, std1 = self.mean_std(params_new, obs)
+        return jnp.sum(jnp.log(std1 / std0) + (std0**2 + (mu0 - mu1) ** 2) / (2.0 * std1**2) - 0.5)
 
-Policy = LinearSoftmax | GaussianMLP
+
+Policy = LinearSoftmax | SoftmaxMLP | GaussianMLP
+POLICIES = ("auto", "linear", "mlp")

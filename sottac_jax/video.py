@@ -46,7 +46,7 @@ def _greedy(spec: LearnerSpec, saved, lane: int):
     hp = _lane(saved.state.hparams, lane)
     ls = _lane(saved.state.learner, lane)
     view = PolicyView(ls.policy_params, ls.obs_stats)
-    noise = spec.policy(hp).noise(jax.random.PRNGKey(0), (1,))
+    noise = spec.make_policy(hp).noise(jax.random.PRNGKey(0), (1,))
 
     @jax.jit
     def act(obs):

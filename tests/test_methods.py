@@ -107,8 +107,9 @@ def test_default_config_validates():
     config = ActorConfig()
     assert config.validate() is config
     for method in methods.METHODS:
-        damping = 0.1 if method == "npg" else -1.0
-        ActorConfig(method=method, damping=damping).validate()
+        damping = 0.1 if method in methods.FISHER_METHODS else -1.0
+        region = dict(max_kl=0.01, trust_region=True) if method == "trpo" else {}
+        ActorConfig(method=method, damping=damping, **region).validate()
 
 
 def test_unknown_method_lists_valid_ones():

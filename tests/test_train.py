@@ -96,7 +96,7 @@ def test_rollout_keeps_termination_and_truncation_apart():
     key = jax.random.PRNGKey(1)
     for _ in range(45):
         key, k_act, k_env = jax.random.split(key, 3)
-        noise = spec.policy(hp).noise(k_act, (config.num_envs,))
+        noise = spec.make_policy(hp).noise(k_act, (config.num_envs,))
         action = learner.act(spec, hp, state, carry.obs, noise)
         out = jax.vmap(env.step)(jax.random.split(k_env, config.num_envs), carry.state, action)
         traj.append((carry.obs, out))

@@ -1,0 +1,122 @@
+"""PPO's actor step: epochs of minibatch Adam on the clipped surrogate.
+
+Schulman et al. 2017, "Proximal Policy Optimization Algorithms", eq. 7:
+
+    L^CLIP(θ) = mean_i min(r_i Â_i, clip(r_i, 1 − ε, 1 + ε) Â_i),   r_i = π_θ(a_i|s_i) / π_old(a_i|s_i),
+
+maximised (plus ``entropy_coef`` times the mean entropy) by
+``actor_epochs`` passes over the batch, each in ``actor_minibatches``
+random minibatches, with Adam (ε 1e-5) after clipping the gradient's global
+norm, as in CleanRL's and brax's PPO. The critic is not part of this loss:
+it is the learner's own, trained before the actor step on the same batch
+(the two-timescale order every method here shares), so PPO's value loss is
+the critic's.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+
+from sottac_jax import trust_region
+from sottac_jax.methods import ActorBatch, ActorInfo
+
+Params = Any
+
+
+def actor_optimizer(max_grad_norm: float) -> optax.GradientTransformation:
+    """Global-norm clipping, then Adam's scaling; the (traced) step size is applied after it."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam(eps=1e-5))
+
+
+def clipped_surrogate(logp: chex.Array, logp_old: chex.Array, advantages: chex.Array, clip_eps) -> chex.Array:
+    """``mean_i min(r_i Â_i, clip(r_i, 1 − ε, 1 + ε) Â_i)`` for ``[N]`` arrays (to be maximised)."""
+    chex.assert_rank([logp, logp_old, advantages], 1)
+    ratio = jnp.exp(logp - logp_old)
+    return jnp.mean(jnp.minimum(ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages))
+
+
+def standardize(x: chex.Array) -> chex.Array:
+    """``(x − mean) / (std + 1e-8)`` over ``x [N]``."""
+    return (x - jnp.mean(x)) / (jnp.std(x) + 1e-8)
+
+
+class _Minibatch(NamedTuple):
+    obs: chex.Array
+    actions: chex.Array
+    advantages: chex.Array
+    occupancy: chex.Array
+    logp_old: chex.Array
+
+
+def ppo_loss(policy, params: Params, mb: _Minibatch, clip_eps, entropy_coef, normalize_advantages: bool):
+    """``−(L^CLIP + c_H · mean entropy)`` on one minibatch ``[M, ...]``."""
+    advantages = standardize(mb.advantages) if normalize_advantages else mb.advantages
+    logp = jax.vmap(policy.log_prob, in_axes=(None, 0, 0))(params, mb.obs, mb.actions)
+    objective = clipped_surrogate(logp, mb.logp_old, mb.occupancy * advantages, clip_eps)
+    entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(params, mb.obs))
+    return -(objective + entropy_coef * entropy)
+
+
+def ppo_step(
+    policy,
+    params: Params,
+    opt_state: Any,
+    batch: ActorBatch,
+    key: chex.PRNGKey,
+    step_size: chex.Numeric,
+    clip_eps: chex.Numeric,
+    entropy_coef: chex.Numeric,
+    *,
+    epochs: int,
+    minibatches: int,
+    max_grad_norm: float,
+    normalize_advantages: bool,
+) -> tuple[Params, Any, ActorInfo]:
+    """``epochs × minibatches`` Adam steps of size ``step_size`` on ``ppo_loss``.
+
+    ``batch`` is ``[N, ...]`` with ``N`` divisible by ``minibatches``; each
+    epoch draws a fresh permutation of the ``N`` samples from ``key``.
+    ``opt_state`` is ``actor_optimizer(max_grad_norm)``'s, carried across
+    iterations in the learner state.
+    """
+    n = batch.obs.shape[0]
+    if n % minibatches:
+        raise ValueError(f"actor_minibatches ({minibatches}) must divide the batch ({n} samples)")
+    opt = actor_optimizer(max_grad_norm)
+    logp_old = jax.vmap(policy.log_prob, in_axes=(None, 0, 0))(params, batch.obs, batch.actions)
+    data = _Minibatch(batch.obs, batch.actions, batch.advantages, batch.occupancy, jax.lax.stop_gradient(logp_old))
+    loss_grad = jax.value_and_grad(
+        lambda p, mb: ppo_loss(policy, p, mb, clip_eps, entropy_coef, normalize_advantages)
+    )
+
+    def epoch(carry, epoch_key):
+        perm = jax.random.permutation(epoch_key, n)
+        shuffled = jax.tree.map(lambda x: x[perm].reshape((minibatches, -1) + x.shape[1:]), data)
+
+        def minibatch(carry, mb):
+            p, s = carry
+            _, grads = loss_grad(p, mb)
+            updates, s = opt.update(grads, s, p)
+            p = optax.apply_updates(p, optax.tree.scale(-step_size, updates))
+            return (p, s), optax.tree.norm(grads)
+
+        return jax.lax.scan(minibatch, carry, shuffled)
+
+    (new_params, opt_state), grad_norms = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, epochs))
+    dtype = logp_old.dtype
+    info = ActorInfo(
+        grad_norm=jnp.mean(grad_norms).astype(dtype),
+        step_norm=optax.tree.norm(optax.tree.sub(new_params, params)).astype(dtype),
+        rejected=jnp.zeros((), bool),
+        solver_iterations=jnp.asarray(epochs * minibatches, jnp.int32),
+        solver_residual=jnp.zeros((), dtype),
+        curvature=jnp.zeros((), dtype),
+        step_scale=jnp.asarray(step_size, dtype),
+        kl=trust_region.mean_kl(policy.kl, params, new_params, batch.obs).astype(dtype),
+    )
+    return new_params, opt_state, info
