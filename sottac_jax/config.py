@@ -125,8 +125,11 @@ class TrainConfig:
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
         from sottac_jax import envs
 
-        envs.get_spec(self.env)
+        spec = envs.get_spec(self.env)
         self.actor.validate()
+        if self.policy == "linear" and spec.policy == "gaussian_mlp":
+            raise ValueError(f"policy linear is the linear softmax, for discrete actions; {self.env} has "
+                             "continuous actions: use policy auto or mlp (the Gaussian MLP)")
         if not self.seeds:
             raise ValueError("seeds: at least one seed is needed")
         if len(set(self.seeds)) != len(self.seeds):

@@ -26,6 +26,8 @@ TAGS = {
     "solver_iterations": "actor/solver_iterations",
     "solver_residual": "actor/solver_residual",
     "curvature": "actor/curvature",
+    "step_scale": "actor/step_scale",
+    "kl": "actor/kl",
     "entropy": "actor/entropy",
     "actor_lr": "actor/lr",
     "eval_return": "eval/return",

@@ -104,6 +104,7 @@ def test_compare_bad_input_exits_2_and_writes_nothing(argv, message, tmp_path, c
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_compare_runs_each_method_and_keeps_complete_runs(tmp_path, capsys):
     out = tmp_path / "cmp"
     argv = ["--quiet", "--methods", "vanilla", "npg", "--seeds", "1", "2", "--total-steps", "1024", "--num-envs",

@@ -96,7 +96,7 @@ def get_spec(name: str) -> EnvSpec:
         return EnvSpec(
             name=name,
             make=lambda: _adapter(prefix).make(env_id),
-            policy="auto",
+            policy="gaussian_mlp" if prefix == "brax" else "auto",
             return_threshold=None,
             host=prefix == "gymnasium",
             description=f"{prefix} {env_id}",
