@@ -128,8 +128,13 @@ def given_overrides(args: argparse.Namespace) -> dict:
     return out
 
 
-def config_from_args(args: argparse.Namespace, **extra) -> TrainConfig:
-    """Tuned defaults for (env, method), then every flag that was given; ``ValueError`` if invalid."""
+def config_from_args(args: argparse.Namespace, validate: bool = True, **extra) -> TrainConfig:
+    """Tuned defaults for (env, method), then every flag that was given; ``ValueError`` if invalid.
+
+    A sweep's base config is validated with each grid point applied instead
+    (``validate=False``): ``--line-search`` with ``--grid max_kl=...`` is
+    valid although the base alone (``max_kl = 0``) is not.
+    """
     env = TrainConfig.env if args.env is None else args.env
     method = TrainConfig.method if args.method is None else args.method
     if method not in METHODS:
@@ -139,7 +144,8 @@ def config_from_args(args: argparse.Namespace, **extra) -> TrainConfig:
     overrides = {"seeds": tuple(seeds), **given_overrides(args), **extra}
     if args.total_steps is not None:
         overrides["total_steps"] = args.total_steps
-    return default_config(env, method, **overrides).validate()
+    config = default_config(env, method, **overrides)
+    return config.validate() if validate else config
 
 
 def run_options(args: argparse.Namespace) -> RunOptions:

@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             both = sorted(given & set(grid))
             if both:
                 raise ValueError(f"{', '.join(both)} given both as --grid and as a flag; give it once")
-            config = cli.config_from_args(args)
+            config = cli.config_from_args(args, validate=False)
             grid = validate_grid(config, grid)
             out = Path(args.out) if args.out else cli.default_out_dir(config, prefix="sweep-")
             run_folder.check_new_out(out, PROG)

@@ -521,7 +521,8 @@ def prepare(
     from sottac_jax.checkpoints import Checkpointer, CheckpointError
     from sottac_jax.sweep import validate_grid
 
-    config.validate()
+    if not grid:  # a sweep's base is validated with each point applied (grid_points)
+        config.validate()
     options.validate()
     out_dir = Path(out_dir)
     grid = validate_grid(config, grid)

@@ -10,6 +10,7 @@ fraction) and draws ``sweep.png``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,9 @@ def sweepable() -> list[str]:
 def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
     """``grid`` as ``{name: tuple of values}``, or ``ValueError`` saying what is wrong.
 
-    Checks the names, that every list is non-empty without repeats, and that
-    every point's config validates (range and sign of each value).
+    Checks the names, that every list is non-empty without repeats, that
+    each value validates in the base config (range and sign), and that every
+    point of the product does.
     """
     names = sweepable()
     out = {}
@@ -48,6 +50,12 @@ def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
             except ValueError as err:
                 raise ValueError(f"grid {name}={value!r}: {err}") from None
         out[name] = values
+    for combo in itertools.product(*out.values()):
+        point = dict(zip(out, combo))
+        try:
+            config.replace(**point).validate()
+        except ValueError as err:
+            raise ValueError(f"grid point {', '.join(f'{k}={v!r}' for k, v in point.items())}: {err}") from None
     return out
 
 

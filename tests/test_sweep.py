@@ -81,7 +81,19 @@ BAD_GRIDS = [
     ([], "at least one --grid"),
     (["--grid", "actor_lr=1", "--env", "gymnax:Nope-v0"], "unknown gymnax environment"),
     (["--grid", "actor_lr=1", "--method", "newton"], "valid methods"),
+    (["--line-search", "--grid", "max_kl=0,0.1"], "grid max_kl=0.0: line_search backtracks"),
+    (["--line-search", "--grid", "actor_lr=1,2"], "line_search backtracks from the trust-region step"),
+    (["--method", "trpo", "--grid", "max_kl=0.01", "--grid", "gae_lambda=0.5,2"], "gae_lambda must lie in"),
 ]
+
+
+def test_a_grid_may_make_the_base_valid():
+    """``--line-search`` needs ``max_kl > 0``; a grid over ``max_kl`` supplies it."""
+    from sottac_jax.defaults import default_config
+    from sottac_jax.sweep import validate_grid
+
+    base = default_config("cartpole", "acgn1", line_search=True)
+    assert validate_grid(base, {"max_kl": (0.01, 0.1)}) == {"max_kl": (0.01, 0.1)}
 
 
 @pytest.mark.parametrize("argv, message", BAD_GRIDS)
