@@ -15,6 +15,7 @@ from sottac_jax.methods import METHODS, ActorConfig
 from sottac_jax.policies import POLICIES, validate_std
 
 SCHEDULES = ("constant", "linear")
+CRITIC_TARGETS = ("td0", "lambda_return")
 PAPER_SEEDS = (42, 100, 2026, 777, 1234)
 
 
@@ -68,6 +69,10 @@ class TrainConfig:
     critic_epochs: int = _field(10, "critic TD(0) passes over each batch, before the actor step")
     critic_minibatches: int = _field(
         1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env"
+    )
+    critic_target: str = _field(
+        "td0", "critic loss: td0 (semi-gradient TD(0), the paper's) or lambda_return (regress on the "
+        "gae_lambda-returns of the critic before the update)"
     )
     critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
     policy: str = _field(
@@ -166,6 +171,8 @@ class TrainConfig:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda must lie in [0, 1] (0: TD(0)), got {self.gae_lambda}")
+        if self.critic_target not in CRITIC_TARGETS:
+            raise ValueError(f"unknown critic_target {self.critic_target!r}; valid: {', '.join(CRITIC_TARGETS)}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; valid: {', '.join(POLICIES)}")
         if self.method == "ppo":

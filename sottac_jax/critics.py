@@ -86,6 +86,11 @@ def critic_loss(
     return 0.5 * jnp.mean((v_t - target) ** 2)
 
 
+def regression_loss(critic: ValueCritic, params: Params, obs_t: chex.Array, target_t: chex.Array) -> chex.Array:
+    """``½ mean (V(s_t) − target_t)²`` with fixed targets (λ-returns, ``critic_target="lambda_return"``)."""
+    return 0.5 * jnp.mean((critic.apply(params, obs_t) - jax.lax.stop_gradient(target_t)) ** 2)
+
+
 class ValueEstimates(NamedTuple):
     """Per-sample estimates from the (updated) critic, all ``[N]``."""
 

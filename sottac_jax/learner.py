@@ -15,7 +15,7 @@ lane); drivers vmap them over lanes of ``(HParams, key)``. ``update`` is one
 iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
 
 1. critic first, on the fast timescale: ``critic_epochs`` Adam passes of
-   semi-gradient TD(0) over the batch;
+   semi-gradient TD(0) over the batch (or of regression on λ-returns);
 2. one actor step (``sottac_jax.methods.actor_step``; PPO's epochs,
    ``sottac_jax.ppo.ppo_step``) with the updated critic's ``Â`` and ``Q̂``
    (TD(0), or GAE with ``gae_lambda > 0``), so that the critic is
@@ -111,6 +111,7 @@ class LearnerSpec:
     rollout_steps: int
     critic_epochs: int
     critic_minibatches: int
+    critic_target: str
     occupancy_weight: bool
     normalize_obs: bool
     actor_schedule: str
@@ -312,7 +313,12 @@ def eval_actions(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: 
 
 
 def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key):
-    """``critic_epochs`` Adam passes of TD(0) over a batch of ``[T, N, ...]`` arrays.
+    """``critic_epochs`` Adam passes over a batch of ``[T, N, ...]`` arrays.
+
+    The loss is semi-gradient TD(0), its targets recomputed at every step
+    (``critic_target = "td0"``, the paper's), or the regression on the
+    λ-returns of the critic before this update, held fixed
+    (``"lambda_return"``, as published PPO/TRPO code trains its value).
 
     Each pass shuffles the rollout's ``T`` time steps and splits them into
     ``critic_minibatches`` minibatches, each holding every env's transitions
@@ -321,11 +327,18 @@ def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Trans
     the critic's own gradients at this size.
     """
     critic, opt = spec.critic, _critic_optimizer(hp)
-    loss_grad = jax.value_and_grad(
-        lambda p, o, r, d, o2: critics.critic_loss(critic, p, o, r, d, o2, hp.gamma)
-    )
+    if spec.critic_target == "lambda_return":
+        v_tp1 = critic.apply(params, traj.next_obs)
+        targets = critics.lambda_returns(traj.reward, traj.terminated, traj.truncated, v_tp1, hp.gamma,
+                                         hp.gae_lambda)
+        loss_grad = jax.value_and_grad(lambda p, o, g: critics.regression_loss(critic, p, o, g))
+        data = (traj.obs, targets)
+    else:
+        loss_grad = jax.value_and_grad(
+            lambda p, o, r, d, o2: critics.critic_loss(critic, p, o, r, d, o2, hp.gamma)
+        )
+        data = (traj.obs, traj.reward, traj.terminated, traj.next_obs)
     n_mb = spec.critic_minibatches
-    data = (traj.obs, traj.reward, traj.terminated, traj.next_obs)
 
     def epoch(carry, epoch_key):
         params, opt_state = carry

@@ -350,3 +350,45 @@ def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
     assert np.all(np.asarray(metrics.finite))
     ev = driver.evaluate(state, 16)
     assert np.all(np.asarray(ev.stochastic_return)[:2] > threshold), ev
+
+
+def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_update(x64):
+    """One epoch of one minibatch: the loss it reports is ``½ mean (V − G^λ)²`` at the critic
+    before the step, ``G^λ`` from the loop's GAE + V, and its Adam step is that loss's."""
+    import optax
+
+    from sottac_jax import learner
+    from sottac_jax.episodes import Transition
+
+    config = default_config("cartpole", "trpo", critic_target="lambda_return", critic_epochs=1,
+                            critic_minibatches=1, critic_hidden=(8,), gae_lambda=0.9, gamma=0.9, critic_lr=0.01)
+    env = dataclasses.make_dataclass("E", ["obs_dim", "action_space"])(2, envs.ActionSpace(discrete=True,
+                                                                                           num_actions=2))
+    spec = learner.LearnerSpec.from_config(config, env)
+    hp = learner.HParams.from_config(config)
+    rng = np.random.default_rng(0)
+    T, n = 6, 2
+    term, trunc = np.zeros((T, n), bool), np.zeros((T, n), bool)
+    term[2, 0], trunc[4, 1] = True, True
+    # a rollout: s_{t+1} is the next row's state except where an episode ended
+    obs = rng.normal(size=(T, n, 2))
+    next_obs = np.concatenate([obs[1:], rng.normal(size=(1, n, 2))])
+    next_obs[term | trunc] = rng.normal(size=(int((term | trunc).sum()), 2))
+    traj = Transition(obs=jnp.asarray(obs), action=jnp.zeros((T, n), jnp.int32), reward=jnp.asarray(rng.normal(size=(T, n))),
+                      terminated=jnp.asarray(term), truncated=jnp.asarray(trunc), next_obs=jnp.asarray(next_obs),
+                      time_index=jnp.zeros((T, n), jnp.int32))
+    params = jax.tree.map(lambda x: x.astype(jnp.float64), spec.critic.init(jax.random.PRNGKey(0)))
+    opt = optax.adam(0.01)
+    new, _, reported = learner.critic_update(spec, hp._replace(gamma=jnp.float64(0.9), gae_lambda=jnp.float64(0.9),
+                                                        critic_lr=jnp.float64(0.01)),
+                                      params, opt.init(params), traj, jax.random.PRNGKey(1))
+    v = np.asarray(spec.critic.apply(params, jnp.asarray(obs)))
+    v_next = np.asarray(spec.critic.apply(params, jnp.asarray(next_obs)))
+    targets = _gae_loop(np.asarray(traj.reward), term, trunc, v, v_next, 0.9, 0.9) + v
+    loss = lambda p: 0.5 * jnp.mean((spec.critic.apply(p, jnp.asarray(obs)) - targets) ** 2)  # noqa: E731
+    np.testing.assert_allclose(float(reported), float(loss(params)), rtol=1e-10)
+    grads = ravel(jax.grad(loss)(params))
+    updates, _ = opt.update(jax.grad(loss)(params), opt.init(params), params)
+    expected = ravel(optax.apply_updates(params, updates))
+    clear = np.abs(grads) > 1e-6  # Adam's first step is ±lr where |g| ≫ ε: compare those
+    np.testing.assert_allclose(ravel(new)[clear], expected[clear], rtol=1e-8)
