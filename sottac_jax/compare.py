@@ -217,6 +217,7 @@ def mean_band(ret: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=None):
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -236,6 +237,7 @@ def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=N
             ax.axhline(result["return_threshold"], color="grey", ls="--", lw=1)
         ax.set_xlabel(label)
         ax.set_ylabel("training return")
+    axes[0].xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())  # 100 k, 1 M: plain digits overlap
     n = result["methods"][0]["seeds"] if result["methods"] else 0
     axes[0].set_title(f"{result['env']}: mean, 95 % bootstrap band over {n} seeds")
     axes[0].legend(loc="best")

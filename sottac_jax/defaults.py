@@ -11,28 +11,37 @@ from sottac_jax.config import TrainConfig
 
 # Overrides of TrainConfig's field defaults, keyed by (env, method).
 DEFAULTS: dict[tuple[str, str], dict] = {
-    # CartPole (measured, README; the env's shared critic is in ENV_DEFAULTS).
+    # CartPole (measured; docs/results/cartpole.md; the env's shared critic is in
+    # ENV_DEFAULTS). Five-seed sweeps at the 409,600-step budget (eval every
+    # chunk), aiming at a five-seed mean training curve at 475 within 100 k
+    # steps: with TD(0) advantages only NPG got there (57 k); GAE 0.95 brought
+    # ACGN2 from 102 k to 39 k (α 12), ACGN1 from 252 k to 84 k (α 18) and
+    # vanilla from 223 k to 92 k (α 45), every final 499-500.
     # ACGN2 wants a large, decaying step and the paper's γ^t weight. With
     # rewards scaled by 0.1, λ = −0.03 is the λ = −0.3 of unscaled rewards
     # (0.1·H2 + λI = 0.1·(H2 + 10λI)).
-    ("cartpole", "acgn2"): dict(actor_lr=6.0, damping=-0.03, actor_schedule="linear"),
+    ("cartpole", "acgn2"): dict(actor_lr=12.0, damping=-0.03, actor_schedule="linear", gae_lambda=0.95),
     # NPG, ACGN1 and vanilla do better without γ^t. Vanilla and ACGN1 also do
     # better with a slower critic (at 1e-2, two or three of five seeds fell back
-    # to ~200) that takes 32 steps per batch rather than 16: the five-seed 475
-    # moved from 348 k to 244 k (ACGN1; 254 k with sottac_jax.xla_cpu's flag)
-    # and from 309 k to 223 k (vanilla).
+    # to ~200) that takes 32 steps per batch rather than 16.
     ("cartpole", "acgn1"): dict(
-        actor_lr=4.5,
+        actor_lr=18.0,
         damping=-0.3,
         actor_schedule="linear",
         occupancy_weight=False,
         critic_lr=3e-3,
         critic_minibatches=32,
+        gae_lambda=0.95,
     ),
     ("cartpole", "npg"): dict(actor_lr=1.0, damping=0.01, actor_schedule="linear", occupancy_weight=False),
     ("cartpole", "vanilla"): dict(
-        actor_lr=15.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3, critic_minibatches=32
+        actor_lr=45.0, actor_schedule="linear", occupancy_weight=False, critic_lr=3e-3, critic_minibatches=32,
+        gae_lambda=0.95,
     ),
+    # TRPO's published KL bound 0.01 got to 475 at 127 k; 0.05 at 70 k (0.1: 90 k, one seed
+    # later fell to ~80). PPO on the linear softmax: Adam 3e-3 at 37 k (3e-4: > 400 k).
+    ("cartpole", "trpo"): dict(max_kl=0.05),
+    ("cartpole", "ppo"): dict(actor_lr=3e-3),
     # LunarLander (measured at 1M steps; README; the env's shared settings are
     # in ENV_DEFAULTS). ACGN2's H2 step is about half Newton, half gradient at
     # |λ| = 10; its Q weights are shifted to the batch minimum (the rewards are
