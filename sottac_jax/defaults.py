@@ -2,7 +2,7 @@
 
 ``default_config(env, method)`` starts from ``TrainConfig``'s field defaults
 and applies the overrides below; command-line flags override both. The
-README's results tables were produced with exactly these values.
+tables in docs/results/ were produced with exactly these values (at the commits they name).
 """
 
 from __future__ import annotations
