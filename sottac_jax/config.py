@@ -83,6 +83,10 @@ class TrainConfig:
     std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation")
     std_max: float = _field(1.0, "Gaussian policy: upper clip of the standard deviation")
     init_std: float = _field(0.5, "Gaussian policy: initial standard deviation")
+    state_std: bool = _field(
+        True, "Gaussian policy: std from a head of the MLP (the paper's), or (--no-state-std) one free "
+        "parameter per action dimension (TRPO's and PPO's published code)"
+    )
     normalize_obs: bool = _field(False, "running observation normalisation (kept in the train state)")
     reward_scale: float = _field(1.0, "multiplies rewards before learning (returns are reported unscaled)")
     iterations_per_chunk: int = _field(8, "iterations per jitted chunk (one lax.scan)")

@@ -107,6 +107,7 @@ class LearnerSpec:
     critic_hidden: tuple[int, ...]
     policy: str
     policy_hidden: tuple[int, ...]
+    state_std: bool
     num_envs: int
     rollout_steps: int
     critic_epochs: int
@@ -148,6 +149,7 @@ class LearnerSpec:
             action_low=space.low,
             action_high=space.high,
             hidden=self.policy_hidden,
+            state_std=self.state_std,
             **std,
         )
 

@@ -137,6 +137,7 @@ class _GaussianTorso(nn.Module):
     hidden: Sequence[int]
     action_dim: int
     init_log_std: float
+    state_std: bool = True
 
     @nn.compact
     def __call__(self, obs):
@@ -144,6 +145,9 @@ class _GaussianTorso(nn.Module):
         for width in self.hidden:
             x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x))
         mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+        if not self.state_std:
+            log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
+            return mean, log_std
         log_std = nn.Dense(
             self.action_dim,
             kernel_init=nn.initializers.orthogonal(0.01),
@@ -170,8 +174,9 @@ class GaussianMLP:
     """Diagonal Gaussian ``N(μ_θ(s), σ_θ(s)²)`` with an MLP torso (paper §4.2).
 
     The mean is ``tanh``-bounded and scaled into ``[action_low, action_high]``;
-    the state-dependent standard deviation ``exp(log σ_θ(s))`` is clipped to
-    ``[std_min, std_max]``. Samples are not squashed: the environment clips
+    the standard deviation ``exp(log σ_θ(s))`` — a head of the MLP, or with
+    ``state_std=False`` one free parameter per action dimension (as TRPO's
+    and PPO's published code) — is clipped to ``[std_min, std_max]``. Samples are not squashed: the environment clips
     them, so ``log_prob`` is the exact Gaussian density of what was sampled.
     """
 
@@ -183,6 +188,7 @@ class GaussianMLP:
     std_min: float = 0.05
     std_max: float = 1.0
     init_std: float = 0.5
+    state_std: bool = True
 
     discrete = False
 
@@ -192,12 +198,15 @@ class GaussianMLP:
 
     @property
     def _net(self) -> _GaussianTorso:
-        return _GaussianTorso(tuple(self.hidden), self.action_dim, 0.0)
+        return _GaussianTorso(tuple(self.hidden), self.action_dim, 0.0, self.state_std)
 
     def init(self, key: chex.PRNGKey) -> Params:
         params = self._net.init(key, jnp.zeros((self.obs_dim,), jnp.float32))
-        # The log-std head's bias is set here rather than by its initializer, so
-        # that init_std may be traced (a swept hyperparameter).
+        # The log-std head's bias (or the free log-std) is set here rather than by
+        # its initializer, so that init_std may be traced (a swept hyperparameter).
+        if not self.state_std:
+            log_std = jnp.full_like(params["params"]["log_std"], _log(self.init_std))
+            return {**params, "params": {**params["params"], "log_std": log_std}}
         name = f"Dense_{len(tuple(self.hidden)) + 1}"
         layer = params["params"][name]
         bias = jnp.full_like(layer["bias"], _log(self.init_std))

@@ -284,8 +284,10 @@ def test_categorical_kl_is_the_direct_sum_and_its_hessian_the_fisher(policy, x64
     _assert_kl_hessian_is_fisher(policy, p_old, obs, [jnp.asarray(a) for a in range(3)], jnp.exp(lp_old))
 
 
-def test_gaussian_kl_against_numerical_integration_and_fisher(x64):
-    policy = GaussianMLP(obs_dim=2, action_dim=1, hidden=(4,), std_min=0.05, std_max=2.0, init_std=0.5)
+@pytest.mark.parametrize("state_std", [True, False])
+def test_gaussian_kl_against_numerical_integration(state_std, x64):
+    policy = GaussianMLP(obs_dim=2, action_dim=1, hidden=(4,), std_min=0.05, std_max=2.0, init_std=0.5,
+                         state_std=state_std)
     p_old = policy.init(jax.random.PRNGKey(0))
     p_new = jax.tree.map(lambda x: x + 0.2, p_old)
     obs = jnp.asarray([0.4, -0.9])
@@ -294,6 +296,17 @@ def test_gaussian_kl_against_numerical_integration_and_fisher(x64):
     lp_old, lp_new = log_probs(p_old, obs, grid), log_probs(p_new, obs, grid)
     integral = float(jnp.trapezoid(jnp.exp(lp_old) * (lp_old - lp_new), grid[:, 0]))
     np.testing.assert_allclose(float(policy.kl(p_old, p_new, obs)), integral, rtol=1e-6)
+
+
+def test_free_std_is_one_parameter_per_action_dimension():
+    policy = GaussianMLP(obs_dim=3, action_dim=2, hidden=(4,), init_std=0.3, state_std=False)
+    params = policy.init(jax.random.PRNGKey(0))
+    assert params["params"]["log_std"].shape == (2,)
+    for seed in range(3):
+        obs = jax.random.normal(jax.random.PRNGKey(seed), (3,))
+        np.testing.assert_allclose(np.asarray(policy.mean_std(params, obs)[1]), 0.3, rtol=1e-6)
+    grad = jax.grad(lambda p: policy.log_prob(p, jnp.ones(3), jnp.asarray([2.0, -2.0])))(params)
+    assert np.all(np.asarray(grad["params"]["log_std"]) != 0.0)
 
 
 def _assert_kl_hessian_is_fisher(policy, params, obs, actions, probs):
