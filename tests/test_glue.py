@@ -97,6 +97,7 @@ def _config(method="vanilla", **kw):
         occupancy_weight=True,
         normalize_obs=False,
         reward_scale=1.0,
+        gae_lambda=0.0,
         iterations_per_chunk=1,
         total_steps=T * N,
     )
@@ -253,6 +254,15 @@ def _reference_update(config, env, state, traj, stats):
     updates, _ = opt.update(jax.grad(loss)(params), opt.init(params), params)
     new_critic = optax.apply_updates(params, updates)
     adv = reward + config.gamma * live * critic.apply(new_critic, nxt) - critic.apply(new_critic, obs)
+    if config.gae_lambda > 0:  # GAE: A_t = δ_t + γλ A_{t+1}, cut where an episode ended and at the rollout's end
+        delta = np.asarray(adv, np.float64).reshape(traj.reward.shape)
+        ended = np.asarray(traj.terminated | traj.truncated)
+        out, running = np.zeros_like(delta), np.zeros(delta.shape[1])
+        for t in reversed(range(delta.shape[0])):
+            carry = np.where(ended[t] | (t == delta.shape[0] - 1), 0.0, running)
+            running = delta[t] + config.gamma * config.gae_lambda * carry
+            out[t] = running
+        adv = jnp.asarray(out.reshape(-1), jnp.float32)
     rho = config.gamma ** t_index if config.occupancy_weight else np.ones_like(t_index)
     weights = jnp.asarray(rho, jnp.float32) * adv
     actions = jnp.asarray(np.asarray(traj.action).reshape(-1))
@@ -282,8 +292,9 @@ def _reference_update(config, env, state, traj, stats):
         dict(occupancy_weight=False, reward_scale=0.3),
         dict(normalize_obs=True),
         dict(method="npg", damping=0.5, max_iters=30, cg_tol=1e-10),
+        dict(gae_lambda=0.9),
     ],
-    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg"],
+    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg", "gae"],
 )
 def test_update_matches_a_hand_written_reference(kw):
     kw = dict(kw)
