@@ -180,7 +180,7 @@ def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
             std = np.array([f.std() if f.size else np.nan for f in finals])
             ax.plot(xs, mean, "o-")
             ax.fill_between(xs, mean - std, mean + std, alpha=0.25)
-            if numeric and min(values) > 0 and max(values) / min(values) >= 10:
+            if numeric and min(values) > 0 and max(values) / min(values) >= 10 and np.isfinite(mean).any():
                 ax.set_xscale("log")
             if not numeric:
                 ax.set_xticks(xs, [str(v) for v in values])

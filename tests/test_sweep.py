@@ -60,7 +60,8 @@ def test_a_static_grid_runs_one_program_per_value(tmp_path):
 
 
 def test_a_diverging_point_is_marked_and_the_others_go_on(tmp_path):
-    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, **TINY)
+    # TD(0): a GAE λ-return of rewards near float32's maximum overflows at any step size
+    config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, gae_lambda=0.0, **TINY)
     summary = run_sweep(config, {"actor_lr": (1.0, 1e30)}, tmp_path / "s", progress=False)
     by_lr = {e["actor_lr"]: e for e in summary["points"]}
     assert by_lr[1e30]["status"] == "nonfinite" and by_lr[1e30]["final_return_mean"] is None

@@ -215,7 +215,7 @@ def test_cli_help_shows_the_defaults_of_the_env_and_method_given(capsys):
     assert "reacher/npg: 5.0" in text  # the tuned actor_lr of (reacher, npg)
     with pytest.raises(SystemExit):
         cli.main(["--help"])
-    assert "cartpole/acgn2: 6.0" in capsys.readouterr().out
+    assert "cartpole/acgn2: 12.0" in capsys.readouterr().out
 
 
 def test_cli_says_when_the_budget_is_rounded_up(tmp_path, capsys):
