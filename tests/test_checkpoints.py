@@ -27,8 +27,10 @@ from sottac_jax.run import VOLATILE_SUMMARY_KEYS
 
 ROOT = Path(__file__).resolve().parent.parent
 # 200 chunks of 2 iterations x 128 steps: long enough to stop on purpose, a second or two to run.
+# TD(0) rather than the default GAE: ACGN2 then ends the 51 k-step run below 500, so that the
+# fresh episodes of `evaluate` can be told from the run's own by their returns.
 TINY = ["--quiet", "--seeds", "1", "2", "--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2",
-        "--eval-episodes", "2", "--eval-every", "2", "--final-eval-episodes", "16"]
+        "--eval-episodes", "2", "--eval-every", "2", "--final-eval-episodes", "16", "--gae-lambda", "0"]
 LONG = TINY + ["--total-steps", str(200 * 256)]
 ROWS_PER_CHUNK = 2 * 2  # seeds x iterations
 
