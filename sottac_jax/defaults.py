@@ -57,6 +57,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("lunarlander", "acgn1"): dict(actor_lr=0.3, damping=-1.0, max_iters=36),
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     ("lunarlander", "vanilla"): dict(actor_lr=2.0),
+    # PPO with the softmax MLP and an entropy bonus of 0.01 (CleanRL's for discrete
+    # actions): 101.9 ± 72.4 over the paper's five seeds at 1,015,808 steps
+    # (docs/results/baselines.md), the best LunarLander five-seed mean here.
+    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
