@@ -65,7 +65,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
     # A1 + A2's curvature along the step neared |λ|.
-    ("reacher", "acgn2"): dict(actor_lr=3.0, damping=-1.0),
+    # ACGN2's direction with the trust-region step (KL bound 0.01, line search) and GAE 0.95:
+    # −4.93 ± 0.43 over the paper's five seeds, against −7.72 ± 0.49 at the fixed step α 3
+    # (Mann–Whitney one-sided p 0.006; docs/results/baselines.md). α is then unused.
+    ("reacher", "acgn2"): dict(actor_lr=3.0, damping=-1.0, max_kl=0.01, line_search=True, gae_lambda=0.95),
     ("reacher", "acgn1"): dict(actor_lr=10.0, damping=-30.0, actor_schedule="linear"),
     ("reacher", "npg"): dict(actor_lr=5.0, damping=0.1),
     ("reacher", "vanilla"): dict(actor_lr=0.3),
