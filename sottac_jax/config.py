@@ -66,7 +66,7 @@ class TrainConfig:
     actor_minibatches: int = _field(32, "ppo: minibatches per pass (must divide the batch)")
     max_grad_norm: float = _field(0.5, "ppo: clip the actor gradient's global norm to this")
     critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)")
-    critic_epochs: int = _field(10, "critic TD(0) passes over each batch, before the actor step")
+    critic_epochs: int = _field(10, "critic passes over each batch (TD(0) or lambda-return regression), before the actor step")
     critic_minibatches: int = _field(
         1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env"
     )
