@@ -12,7 +12,7 @@ import math
 from typing import Any
 
 from sottac_jax.methods import METHODS, ActorConfig
-from sottac_jax.policies import POLICIES, validate_std
+from sottac_jax.policies import validate_policy, validate_std
 
 SCHEDULES = ("constant", "linear")
 CRITIC_TARGETS = ("td0", "lambda_return")
@@ -136,9 +136,9 @@ class TrainConfig:
 
         spec = envs.get_spec(self.env)
         self.actor.validate()
-        if self.policy == "linear" and spec.policy == "gaussian_mlp":
-            raise ValueError(f"policy linear is the linear softmax, for discrete actions; {self.env} has "
-                             "continuous actions: use policy auto or mlp (the Gaussian MLP)")
+        # Where the registry knows the actions are continuous; other envs are checked with their
+        # action space when the learner is built (LearnerSpec.from_config).
+        validate_policy(self.policy, spec.policy != "gaussian_mlp", self.env)
         if not self.seeds:
             raise ValueError("seeds: at least one seed is needed")
         if len(set(self.seeds)) != len(self.seeds):
@@ -177,8 +177,6 @@ class TrainConfig:
             raise ValueError(f"gae_lambda must lie in [0, 1] (0: TD(0)), got {self.gae_lambda}")
         if self.critic_target not in CRITIC_TARGETS:
             raise ValueError(f"unknown critic_target {self.critic_target!r}; valid: {', '.join(CRITIC_TARGETS)}")
-        if self.policy not in POLICIES:
-            raise ValueError(f"unknown policy {self.policy!r}; valid: {', '.join(POLICIES)}")
         if self.method == "ppo":
             if self.batch_size % self.actor_minibatches:
                 raise ValueError(

@@ -36,14 +36,14 @@ def _check(obs: chex.Array, actions: chex.Array, weights: chex.Array | None) -> 
         chex.assert_equal_shape_prefix([obs, weights], 1)
 
 
-def _batched_log_prob(log_prob: LogProb, obs, actions) -> Callable[[Params], chex.Array]:
+def batched_log_prob(log_prob: LogProb, obs, actions) -> Callable[[Params], chex.Array]:
     """``params -> [N]`` log-probabilities of the batch."""
     return lambda params: jax.vmap(log_prob, in_axes=(None, 0, 0))(params, obs, actions)
 
 
 def weighted_log_prob_surrogate(log_prob: LogProb, obs, actions, weights) -> Callable[[Params], chex.Array]:
     """``θ ↦ mean_i w_i log π_θ(a_i|s_i)`` with the weights held fixed."""
-    logp = _batched_log_prob(log_prob, obs, actions)
+    logp = batched_log_prob(log_prob, obs, actions)
     return lambda params: jnp.mean(jax.lax.stop_gradient(weights) * logp(params))
 
 
@@ -53,7 +53,7 @@ def likelihood_ratio_surrogate(log_prob: LogProb, params_old, obs, actions, weig
     Its Hessian at ``θ_old`` is ``mean_i w_i ∇²π_i/π_i =
     mean_i w_i (∇²log π_i + ∇log π_i ∇log π_iᵀ)``: H1 + H2 in one HVP.
     """
-    logp = _batched_log_prob(log_prob, obs, actions)
+    logp = batched_log_prob(log_prob, obs, actions)
     logp_old = jax.lax.stop_gradient(logp(params_old))
     w = jax.lax.stop_gradient(weights)
     return lambda params: jnp.mean(w * jnp.exp(logp(params) - logp_old))
@@ -79,7 +79,7 @@ def outer_product_operator(log_prob: LogProb, params: Params, obs, actions, weig
     transpose.
     """
     _check(obs, actions, weights)
-    logp = _batched_log_prob(log_prob, obs, actions)
+    logp = batched_log_prob(log_prob, obs, actions)
     logp_value, jvp = jax.linearize(logp, params)
     vjp = jax.linear_transpose(jvp, params)
     # The transpose only accepts cotangents of the log-prob's own dtype (e.g.
@@ -125,7 +125,7 @@ def acgn1(log_prob: LogProb, params: Params, obs, actions, advantages) -> Linear
     ``θ = θ_old``, without a second forward pass for ``log π_θold``.
     """
     _check(obs, actions, advantages)
-    logp = _batched_log_prob(log_prob, obs, actions)
+    logp = batched_log_prob(log_prob, obs, actions)
     w = jax.lax.stop_gradient(advantages)
 
     def surrogate(theta: Params) -> chex.Array:

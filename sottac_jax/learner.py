@@ -41,7 +41,7 @@ import optax
 from sottac_jax import critics, methods, ppo
 from sottac_jax.envs.base import ActionSpace
 from sottac_jax.episodes import EpisodeStats, Transition
-from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP
+from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP, validate_policy
 
 Params = Any
 
@@ -125,9 +125,7 @@ class LearnerSpec:
         values = {name: getattr(config, name) for name in names}
         values["critic_hidden"] = tuple(config.critic_hidden)
         values["policy_hidden"] = tuple(config.policy_hidden)
-        if config.policy == "linear" and not env.action_space.discrete:
-            raise ValueError(f"policy linear is the linear softmax, for discrete actions; {config.env} has "
-                             "continuous actions: use policy auto or mlp (the Gaussian MLP)")
+        validate_policy(config.policy, env.action_space.discrete, config.env)
         return cls(obs_dim=env.obs_dim, action_space=env.action_space, **values)
 
     @property

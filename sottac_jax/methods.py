@@ -61,7 +61,8 @@ class ActorConfig:
     ``acgn2``; for ``npg`` and ``trpo`` it is δ of ``F + δI`` and must be
     positive; it is unused by ``vanilla``. ``trust_region`` (static) says
     whether the step is scaled to ``max_kl`` (which may be traced) rather
-    than taken as ``α Δ``; ``line_search`` adds TRPO's backtracking. ``max_iters`` bounds CG iterations or is the
+    than taken as ``α Δ``; ``line_search`` adds TRPO's backtracking.
+    ``max_iters`` bounds CG iterations or is the
     inner iteration's count. ``q_baseline = "batch_min"`` subtracts the batch
     minimum from ACGN2's Q weights so that they are non-negative (and H2 NSD)
     without changing the rewards of the task.
@@ -244,7 +245,7 @@ def actor_step(
         if config.line_search:
             weights = batch.occupancy * batch.advantages
             search = trust_region.line_search(
-                lambda p: trust_region.surrogate_gain(log_prob, params, p, batch.obs, batch.actions, weights),
+                trust_region.surrogate_gain(log_prob, params, batch.obs, batch.actions, weights),
                 lambda p: trust_region.mean_kl(kl, params, p, batch.obs),
                 params,
                 optax.tree.scale(scale, direction),

@@ -255,3 +255,12 @@ class GaussianMLP:
 
 Policy = LinearSoftmax | SoftmaxMLP | GaussianMLP
 POLICIES = ("auto", "linear", "mlp")
+
+
+def validate_policy(choice: str, discrete: bool, env: str) -> None:
+    """``choice`` is one of ``POLICIES`` and fits ``env``'s actions, or ``ValueError``."""
+    if choice not in POLICIES:
+        raise ValueError(f"unknown policy {choice!r}; valid: {', '.join(POLICIES)}")
+    if choice == "linear" and not discrete:
+        raise ValueError(f"policy linear is the linear softmax, for discrete actions; {env} has "
+                         "continuous actions: use policy auto or mlp (the Gaussian MLP)")

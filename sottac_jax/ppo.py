@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import optax
 
 from sottac_jax import trust_region
+from sottac_jax.curvature import batched_log_prob
 from sottac_jax.methods import ActorBatch, ActorInfo
 
 Params = Any
@@ -56,7 +57,7 @@ class _Minibatch(NamedTuple):
 def ppo_loss(policy, params: Params, mb: _Minibatch, clip_eps, entropy_coef, normalize_advantages: bool):
     """``−(L^CLIP + c_H · mean entropy)`` on one minibatch ``[M, ...]``."""
     advantages = standardize(mb.advantages) if normalize_advantages else mb.advantages
-    logp = jax.vmap(policy.log_prob, in_axes=(None, 0, 0))(params, mb.obs, mb.actions)
+    logp = batched_log_prob(policy.log_prob, mb.obs, mb.actions)(params)
     objective = clipped_surrogate(logp, mb.logp_old, mb.occupancy * advantages, clip_eps)
     entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(params, mb.obs))
     return -(objective + entropy_coef * entropy)
@@ -88,7 +89,7 @@ def ppo_step(
     if n % minibatches:
         raise ValueError(f"actor_minibatches ({minibatches}) must divide the batch ({n} samples)")
     opt = actor_optimizer(max_grad_norm)
-    logp_old = jax.vmap(policy.log_prob, in_axes=(None, 0, 0))(params, batch.obs, batch.actions)
+    logp_old = batched_log_prob(policy.log_prob, batch.obs, batch.actions)(params)
     data = _Minibatch(batch.obs, batch.actions, batch.advantages, batch.occupancy, jax.lax.stop_gradient(logp_old))
     loss_grad = jax.value_and_grad(
         lambda p, mb: ppo_loss(policy, p, mb, clip_eps, entropy_coef, normalize_advantages)

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from sottac_jax.curvature import batched_log_prob
+
 Params = Any
 
 BACKTRACK = 0.8
@@ -34,8 +36,7 @@ KL_TOLERANCE = 1.5
 
 def fisher_quadratic(log_prob, params: Params, obs: chex.Array, actions: chex.Array, direction: Params) -> chex.Array:
     """``ΔᵀFΔ = mean_i (∇log π(a_i|s_i) · Δ)²`` for ``obs [N, ...]``, ``actions [N, ...]``."""
-    logp = lambda p: jax.vmap(log_prob, in_axes=(None, 0, 0))(p, obs, actions)
-    _, tangent = jax.jvp(logp, (params,), (direction,))
+    _, tangent = jax.jvp(batched_log_prob(log_prob, obs, actions), (params,), (direction,))
     return jnp.mean(tangent**2)
 
 
@@ -45,10 +46,14 @@ def kl_scale(quadratic: chex.Array, max_kl: chex.Numeric) -> chex.Array:
     return jnp.where(ok, jnp.sqrt(2.0 * max_kl / jnp.where(ok, quadratic, 1.0)), 0.0)
 
 
-def surrogate_gain(log_prob, params_old: Params, params_new: Params, obs, actions, weights) -> chex.Array:
-    """``mean_i w_i (π_new(a_i|s_i) / π_old(a_i|s_i) − 1)``: the importance-sampled improvement."""
-    logp = lambda p: jax.vmap(log_prob, in_axes=(None, 0, 0))(p, obs, actions)
-    return jnp.mean(weights * (jnp.exp(logp(params_new) - logp(params_old)) - 1.0))
+def surrogate_gain(log_prob, params_old: Params, obs, actions, weights) -> Callable[[Params], chex.Array]:
+    """``θ ↦ mean_i w_i (π_θ(a_i|s_i) / π_old(a_i|s_i) − 1)``: the importance-sampled improvement.
+
+    ``log π_old`` is computed once, here, for every candidate the function is then called on.
+    """
+    logp = batched_log_prob(log_prob, obs, actions)
+    logp_old = logp(params_old)
+    return lambda params: jnp.mean(weights * (jnp.exp(logp(params) - logp_old) - 1.0))
 
 
 def mean_kl(kl, params_old: Params, params_new: Params, obs: chex.Array) -> chex.Array:

@@ -144,8 +144,7 @@ def test_trpo_without_an_improving_candidate_takes_no_step(x64):
     params, batch = _problem(2)
     flipped = batch._replace(advantages=-batch.advantages)
     config = _region("trpo", 0.01, line_search=True)
-    gain_fn = lambda p: trust_region.surrogate_gain(SOFTMAX.log_prob, params, p, batch.obs, batch.actions,  # noqa: E731
-                                                    batch.advantages)
+    gain_fn = trust_region.surrogate_gain(SOFTMAX.log_prob, params, batch.obs, batch.actions, batch.advantages)
     # the step for the flipped advantages, judged on the true ones, never gains:
     new_flipped, _ = actor_step(_region("trpo", 0.01), SOFTMAX.log_prob, params, flipped, 1.0)
     direction = jax.tree.map(lambda a, b: a - b, new_flipped, params)
