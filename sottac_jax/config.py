@@ -16,6 +16,7 @@ from sottac_jax.policies import validate_policy, validate_std
 
 SCHEDULES = ("constant", "linear")
 CRITIC_TARGETS = ("td0", "lambda_return")
+ADVANTAGE_CRITICS = ("updated", "previous")
 PAPER_SEEDS = (42, 100, 2026, 777, 1234)
 
 
@@ -73,6 +74,11 @@ class TrainConfig:
     critic_target: str = _field(
         "td0", "critic loss: td0 (semi-gradient TD(0), the paper's) or lambda_return (regress on the "
         "gae_lambda-returns of the critic before the update)"
+    )
+    advantage_critic: str = _field(
+        "updated", "the critic the actor's advantages and Q come from: updated (fitted to this batch first, "
+        "the paper's two-timescale order) or previous (as it was when the batch was collected, then fitted: "
+        "published TRPO/PPO)"
     )
     critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
     policy: str = _field(
@@ -177,6 +183,10 @@ class TrainConfig:
             raise ValueError(f"gae_lambda must lie in [0, 1] (0: TD(0)), got {self.gae_lambda}")
         if self.critic_target not in CRITIC_TARGETS:
             raise ValueError(f"unknown critic_target {self.critic_target!r}; valid: {', '.join(CRITIC_TARGETS)}")
+        if self.advantage_critic not in ADVANTAGE_CRITICS:
+            raise ValueError(
+                f"unknown advantage_critic {self.advantage_critic!r}; valid: {', '.join(ADVANTAGE_CRITICS)}"
+            )
         if self.method == "ppo":
             if self.batch_size % self.actor_minibatches:
                 raise ValueError(

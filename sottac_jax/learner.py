@@ -113,6 +113,7 @@ class LearnerSpec:
     critic_epochs: int
     critic_minibatches: int
     critic_target: str
+    advantage_critic: str
     occupancy_weight: bool
     normalize_obs: bool
     actor_schedule: str
@@ -371,7 +372,14 @@ def _all_finite(tree) -> chex.Array:
 def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition,
            ep: EpisodeStats) -> tuple[LearnerState, IterationMetrics]:
     """Critic then actor on one batch ``traj [T, N, ...]`` of raw observations;
-    ``ep`` holds the training episodes that ended in it."""
+    ``ep`` holds the training episodes that ended in it.
+
+    The actor's advantages and ``Q̂`` come from the critic just fitted to this
+    batch (``advantage_critic = "updated"``, the paper's order), or from the
+    critic as it was when the batch was collected (``"previous"``, as
+    published TRPO and PPO code): a critic fitted to these very returns
+    explains part of them, and the advantages it leaves are smaller.
+    """
     key, k_critic = jax.random.split(state.key)
     policy = spec.make_policy(hp)
     raw_obs = traj.obs.reshape((-1, traj.obs.shape[-1]))
@@ -384,11 +392,12 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic
     )
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
+    value_params = critic_params if spec.advantage_critic == "updated" else state.critic_params
     if spec.gae:
-        est = critics.gae_estimates(spec.critic, critic_params, traj.obs, traj.reward, traj.terminated,
+        est = critics.gae_estimates(spec.critic, value_params, traj.obs, traj.reward, traj.terminated,
                                     traj.truncated, traj.next_obs, hp.gamma, hp.gae_lambda)
     else:
-        est = critics.estimates(spec.critic, critic_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
+        est = critics.estimates(spec.critic, value_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
                                 hp.gamma)
     if spec.occupancy_weight:
         occupancy = jnp.power(hp.gamma, flat.time_index.astype(jnp.float32))

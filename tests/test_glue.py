@@ -229,7 +229,8 @@ def test_rollout_continues_from_the_carried_env_state():
 
 def _reference_update(config, env, state, traj, stats):
     """Critic (one Adam step on ½ mean (V − sg[r + γ(1 − term)V'])²) then the vanilla or
-    NPG actor step with the updated critic, observations normalised by ``stats``."""
+    NPG actor step with the updated critic (or the one before the update, with
+    ``advantage_critic="previous"``), observations normalised by ``stats``."""
     critic = critics.ValueCritic(obs_dim=env.obs_dim, hidden=tuple(config.critic_hidden))
     policy = LinearSoftmax(obs_dim=env.obs_dim, num_actions=env.action_space.num_actions)
     mean, var = (np.asarray(x, np.float64) for x in stats[:2])
@@ -253,7 +254,8 @@ def _reference_update(config, env, state, traj, stats):
     opt = optax.adam(config.critic_lr)
     updates, _ = opt.update(jax.grad(loss)(params), opt.init(params), params)
     new_critic = optax.apply_updates(params, updates)
-    adv = reward + config.gamma * live * critic.apply(new_critic, nxt) - critic.apply(new_critic, obs)
+    value = new_critic if config.advantage_critic == "updated" else params
+    adv = reward + config.gamma * live * critic.apply(value, nxt) - critic.apply(value, obs)
     if config.gae_lambda > 0:  # GAE: A_t = δ_t + γλ A_{t+1}, cut where an episode ended and at the rollout's end
         delta = np.asarray(adv, np.float64).reshape(traj.reward.shape)
         ended = np.asarray(traj.terminated | traj.truncated)
@@ -293,8 +295,10 @@ def _reference_update(config, env, state, traj, stats):
         dict(normalize_obs=True),
         dict(method="npg", damping=0.5, max_iters=30, cg_tol=1e-10),
         dict(gae_lambda=0.9),
+        dict(advantage_critic="previous"),
+        dict(advantage_critic="previous", gae_lambda=0.9, method="npg", damping=0.5, max_iters=30, cg_tol=1e-10),
     ],
-    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg", "gae"],
+    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg", "gae", "previous-critic", "previous-critic-gae-npg"],
 )
 def test_update_matches_a_hand_written_reference(kw):
     kw = dict(kw)

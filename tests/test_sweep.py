@@ -49,6 +49,24 @@ def test_each_lane_of_a_sweep_is_bit_for_bit_the_train_run(tmp_path):
     assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 0
 
 
+@pytest.mark.slow
+def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path):
+    """The same on MJX Reacher, the scan collector with the physics in the program."""
+    pytest.importorskip("brax")
+    config = default_config("reacher", "acgn2", seeds=(42, 100), num_envs=4, rollout_steps=50,
+                            iterations_per_chunk=2, total_steps=4 * 50 * 2 * 2, eval_episodes=4,
+                            final_eval_episodes=4, eval_every=1)
+    summary = run_sweep(config, {"max_kl": (0.003, 0.03)}, tmp_path / "sweep", progress=False)
+    assert summary["lanes"] == 4
+    rows = _rows(tmp_path / "sweep" / "metrics.csv")
+    run_experiment(config.replace(max_kl=0.03), tmp_path / "run", progress=False)
+    mine = [{k: v for k, v in r.items() if k != "hp_max_kl"} for r in rows if float(r["hp_max_kl"]) == 0.03]
+    assert mine == _rows(tmp_path / "run" / "metrics.csv")
+    final = json.loads((tmp_path / "run" / "summary.json").read_text())
+    entry = next(e for e in summary["points"] if e["max_kl"] == 0.03)
+    assert entry["final_return_mean"] == final["mean_final_return"]
+
+
 def test_a_static_grid_runs_one_program_per_value(tmp_path):
     config = default_config("cartpole", "vanilla", seeds=(1, 2), **TINY)
     summary = run_sweep(config, {"critic_hidden": ((8,), (16, 16))}, tmp_path / "s", progress=False)
