@@ -58,9 +58,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("lunarlander", "npg"): dict(actor_lr=0.3, damping=0.1, max_iters=36),
     ("lunarlander", "vanilla"): dict(actor_lr=2.0),
     # PPO with the softmax MLP and an entropy bonus of 0.01 (CleanRL's for discrete
-    # actions): 101.9 ± 72.4 over the paper's five seeds at 1,015,808 steps
-    # (docs/results/baselines.md), the best LunarLander five-seed mean here.
-    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01),
+    # actions). Two-seed sweeps at 1 M (docs/results/baselines.md): GAE 0.98 over
+    # 0.95 (150 against 78), then Adam 1e-3 over 3e-4, 6e-4 and 1.5e-3 (221, 150,
+    # 198, 198); the λ-return critic did worse than TD(0) (100–123).
+    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
