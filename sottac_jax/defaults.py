@@ -62,6 +62,9 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # 0.95 (150 against 78), then Adam 1e-3 over 3e-4, 6e-4 and 1.5e-3 (221, 150,
     # 198, 198); the λ-return critic did worse than TD(0) (100–123).
     ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3),
+    # TRPO on the linear softmax: GAE 0.98 over its default 0.95 on the paper's five
+    # seeds at 1 M, 134.5 ± 33.9 against 91.6 ± 49.9 (docs/results/baselines.md).
+    ("lunarlander", "trpo"): dict(gae_lambda=0.98),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when

@@ -1,0 +1,86 @@
+"""Where a scan-driven run's first compile goes: each program alone, then all side by side.
+
+    python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1]
+
+A run of a gymnax or brax env compiles four programs (``JaxDriver``): init
+(a reset per env), the chunk (``iterations_per_chunk`` iterations of
+rollout, critic and actor, the env's step and reset inside), and one
+evaluation per episode count (periodic and final), each with the env's step
+and reset again. This lowers each of them, compiles each alone with the
+persistent compilation cache off, and then compiles all four side by side
+(``drivers.compile_all``, what ``train`` does), and prints the seconds of
+each, their sum and the side-by-side total; ``--repeats`` gives medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from sottac_jax.defaults import default_config
+from sottac_jax.methods import METHODS
+
+
+def _lower_all(driver, lanes) -> dict:
+    """The four programs lowered afresh: JAX's in-memory caches are cleared first,
+    so that each is compiled again rather than found."""
+    import jax
+
+    jax.clear_caches()
+    config = driver.config
+    shapes = jax.eval_shape(driver._init_fn, lanes.hparams, lanes.keys)
+    lowered = {"init": driver._init_fn.lower(lanes.hparams, lanes.keys), "chunk": driver._chunk.lower(shapes)}
+    for n in sorted({config.eval_episodes, config.final_eval_episodes}):
+        lowered[f"evaluate {n}"] = driver._eval_fn(n).lower(shapes)
+    return lowered
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench_compile", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="reacher", help="a gymnax or brax environment")
+    parser.add_argument("--method", default="acgn2", choices=METHODS, help="actor-step rule")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[42, 100], help="run seeds (the lane count)")
+    parser.add_argument("--repeats", type=int, default=1, help="compiles of each kind; medians are reported")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be a positive integer, got {args.repeats}")
+    from sottac_jax import compile_cache, envs
+    from sottac_jax.drivers import JaxDriver, compile_all, config_lanes
+
+    try:
+        config = default_config(args.env, args.method, seeds=tuple(args.seeds)).validate()
+    except ValueError as err:
+        parser.error(str(err))
+    if envs.get_spec(config.env).host:
+        parser.error(f"{config.env} is stepped on the host; this measures the scan-driven envs' programs")
+    compile_cache.disable()
+    driver = JaxDriver(config, envs.make_env(config.env))
+    lanes = config_lanes(config)
+    alone: dict[str, list[float]] = {}
+    together: list[float] = []
+    for _ in range(args.repeats):
+        for name in _lower_all(driver, lanes):
+            low = _lower_all(driver, lanes)[name]
+            start = time.perf_counter()
+            low.compile()
+            alone.setdefault(name, []).append(time.perf_counter() - start)
+        lowered = _lower_all(driver, lanes)
+        start = time.perf_counter()
+        compile_all(lowered)
+        together.append(time.perf_counter() - start)
+    med = {name: statistics.median(t) for name, t in alone.items()}
+    print(f"{config.env} / {config.method}: {len(config.seeds)} lanes, batch {config.num_envs} x "
+          f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
+    print("| program | compile s |")
+    print("|---|---|")
+    for name, t in med.items():
+        print(f"| {name} | {t:.1f} |")
+    total, side = sum(med.values()), statistics.median(together)
+    print(f"| all, one after another | {total:.1f} |")
+    print(f"| all, side by side | {side:.1f} ({total / side:.2f}x) |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
