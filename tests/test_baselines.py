@@ -330,6 +330,8 @@ def _assert_kl_hessian_is_fisher(policy, params, obs, actions, probs):
     (dict(method="ppo", actor_minibatches=3), "actor_minibatches .* must divide the batch"),
     (dict(method="ppo", clip_eps=0.0), "clip_eps must be a positive"),
     (dict(policy="deep"), "unknown policy 'deep'"),
+    (dict(critic_target="mc"), "unknown critic_target 'mc'; valid: td0, lambda_return"),
+    (dict(advantage_critic="next"), "unknown advantage_critic 'next'; valid: updated, previous"),
 ])
 def test_bad_configurations_say_what_is_wrong(overrides, message):
     with pytest.raises(ValueError, match=message):
