@@ -82,7 +82,12 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # α g/|λ| (norm 19) halved the policy's entropy and the return with it
     # (131 at 311 k). At λ = −300 the fallback is small and the solve is
     # Newton-like once |H2| ≫ 300. ACGN1 likewise needs |λ| = 300.
-    ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-300.0),
+    # ACGN2 now takes the trust-region step (KL bound 0.01, line search) with GAE 0.95 and
+    # standardised advantages, λ −100 (two-seed probe of −1, −10, −100: 449, 459, 462 at
+    # 311 k, against 358 for the fixed step α 10, λ −300): 556.9 ± 14.6 over the paper's
+    # five seeds at 1 M (docs/results/baselines.md). α is then unused.
+    ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.95,
+                                normalize_advantages=True),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
     ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
     ("humanoid", "vanilla"): dict(actor_lr=0.01),
