@@ -60,8 +60,11 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # PPO with the softmax MLP and an entropy bonus of 0.01 (CleanRL's for discrete
     # actions). Two-seed sweeps at 1 M (docs/results/baselines.md): GAE 0.98 over
     # 0.95 (150 against 78), then Adam 1e-3 over 3e-4, 6e-4 and 1.5e-3 (221, 150,
-    # 198, 198); the λ-return critic did worse than TD(0) (100–123).
-    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3),
+    # 198, 198); the λ-return critic did worse than TD(0) (100–123). Eight critic
+    # minibatches (80 Adam steps per batch, not 10) lifted the two lowest seeds from
+    # 150 to 263; over the five: 263.4 ± 6.2, every seed above 250.
+    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3,
+                                 critic_minibatches=8),
     # TRPO on the linear softmax: GAE 0.98 over its default 0.95 on the paper's five
     # seeds at 1 M, 134.5 ± 33.9 against 91.6 ± 49.9 (docs/results/baselines.md).
     ("lunarlander", "trpo"): dict(gae_lambda=0.98),
