@@ -65,9 +65,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # 150 to 263; over the five: 263.4 ± 6.2, every seed above 250.
     ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3,
                                  critic_minibatches=8),
-    # TRPO on the linear softmax: GAE 0.98 over its default 0.95 on the paper's five
-    # seeds at 1 M, 134.5 ± 33.9 against 91.6 ± 49.9 (docs/results/baselines.md).
-    ("lunarlander", "trpo"): dict(gae_lambda=0.98),
+    # TRPO on the linear softmax, the paper's five seeds at 1 M (docs/results/baselines.md):
+    # GAE 0.98 over its default 0.95, 134.5 ± 33.9 against 91.6 ± 49.9; then eight critic
+    # minibatches, as PPO's, 221.2 ± 30.2.
+    ("lunarlander", "trpo"): dict(gae_lambda=0.98, critic_minibatches=8),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
