@@ -60,15 +60,13 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # PPO with the softmax MLP and an entropy bonus of 0.01 (CleanRL's for discrete
     # actions). Two-seed sweeps at 1 M (docs/results/baselines.md): GAE 0.98 over
     # 0.95 (150 against 78), then Adam 1e-3 over 3e-4, 6e-4 and 1.5e-3 (221, 150,
-    # 198, 198); the λ-return critic did worse than TD(0) (100–123). Eight critic
-    # minibatches (80 Adam steps per batch, not 10) lifted the two lowest seeds from
-    # 150 to 263; over the five: 263.4 ± 6.2, every seed above 250.
-    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3,
-                                 critic_minibatches=8),
+    # 198, 198); the λ-return critic did worse than TD(0) (100–123). With the env's eight
+    # critic minibatches: 263.4 ± 6.2 over the five, every seed above 250.
+    ("lunarlander", "ppo"): dict(policy="mlp", entropy_coef=0.01, gae_lambda=0.98, actor_lr=1e-3),
     # TRPO on the linear softmax, the paper's five seeds at 1 M (docs/results/baselines.md):
-    # GAE 0.98 over its default 0.95, 134.5 ± 33.9 against 91.6 ± 49.9; then eight critic
-    # minibatches, as PPO's, 221.2 ± 30.2.
-    ("lunarlander", "trpo"): dict(gae_lambda=0.98, critic_minibatches=8),
+    # GAE 0.98 over its default 0.95, 134.5 ± 33.9 against 91.6 ± 49.9 (one critic
+    # minibatch); with the env's eight, 221.2 ± 30.2.
+    ("lunarlander", "trpo"): dict(gae_lambda=0.98),
     # Reacher (measured: two-seed sweeps, then the paper's five at 998,400 steps;
     # README). Vanilla and ACGN1 at α = 3, λ = −1 drove the std to its maximum
     # (≈ −70, worse than random); ACGN1 at |λ| ≤ 10 collapsed on a seed when
@@ -115,9 +113,13 @@ ENV_DEFAULTS: dict[str, dict] = {
     # No γ^t occupancy weight: late landing states would get almost no weight.
     # 32 envs per seed (batch 4096) gave every method steadier curvature and
     # gradients than 16, and halves the per-step cost of the host loop.
+    # Eight critic minibatches (80 Adam steps per batch, not 10 full-batch ones): over the
+    # paper's five seeds at 1 M, NPG 93.9 → 190.2, ACGN1 −23.1 → 212.3, ACGN2 29.9 → 196.1,
+    # vanilla 30.1 → 47.3, PPO 191.9 → 263.4, TRPO 134.5 → 221.2 (docs/results/baselines.md).
     "lunarlander": dict(
         total_steps=1_000_000,
         num_envs=32,
+        critic_minibatches=8,
         normalize_obs=True,
         occupancy_weight=False,
         actor_schedule="linear",
