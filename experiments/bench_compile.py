@@ -1,4 +1,4 @@
-"""Where a scan-driven run's first compile goes: each program alone, then all side by side.
+"""Where a scan-driven run's first compile goes: each of its programs, compiled alone.
 
     python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1]
 
@@ -6,10 +6,9 @@ A run of a gymnax or brax env compiles four programs (``JaxDriver``): init
 (a reset per env), the chunk (``iterations_per_chunk`` iterations of
 rollout, critic and actor, the env's step and reset inside), and one
 evaluation per episode count (periodic and final), each with the env's step
-and reset again. This lowers each of them, compiles each alone with the
-persistent compilation cache off, and then compiles all four side by side
-(``drivers.compile_all``, what ``train`` does), and prints the seconds of
-each, their sum and the side-by-side total; ``--repeats`` gives medians.
+and reset again. This lowers each of them afresh and compiles it with the
+persistent compilation cache off, and prints the seconds of each and their
+sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
 """
 
 from __future__ import annotations
@@ -22,18 +21,21 @@ from sottac_jax.defaults import default_config
 from sottac_jax.methods import METHODS
 
 
-def _lower_all(driver, lanes) -> dict:
-    """The four programs lowered afresh: JAX's in-memory caches are cleared first,
-    so that each is compiled again rather than found."""
+def _lower(driver, lanes, only: str | None = None) -> dict:
+    """The programs (``only`` that one) lowered afresh: JAX's in-memory caches are
+    cleared first, so that each is compiled again rather than found."""
     import jax
 
     jax.clear_caches()
     config = driver.config
     shapes = jax.eval_shape(driver._init_fn, lanes.hparams, lanes.keys)
-    lowered = {"init": driver._init_fn.lower(lanes.hparams, lanes.keys), "chunk": driver._chunk.lower(shapes)}
+    makers = {
+        "init": lambda: driver._init_fn.lower(lanes.hparams, lanes.keys),
+        "chunk": lambda: driver._chunk.lower(shapes),
+    }
     for n in sorted({config.eval_episodes, config.final_eval_episodes}):
-        lowered[f"evaluate {n}"] = driver._eval_fn(n).lower(shapes)
-    return lowered
+        makers[f"evaluate {n}"] = lambda n=n: driver._eval_fn(n).lower(shapes)
+    return {name: make() for name, make in makers.items() if only in (None, name)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")
     from sottac_jax import compile_cache, envs
-    from sottac_jax.drivers import JaxDriver, compile_all, config_lanes
+    from sottac_jax.drivers import JaxDriver, config_lanes
 
     try:
         config = default_config(args.env, args.method, seeds=tuple(args.seeds)).validate()
@@ -57,28 +59,22 @@ def main(argv: list[str] | None = None) -> int:
     compile_cache.disable()
     driver = JaxDriver(config, envs.make_env(config.env))
     lanes = config_lanes(config)
-    alone: dict[str, list[float]] = {}
-    together: list[float] = []
+    episodes = sorted({config.eval_episodes, config.final_eval_episodes})
+    seconds: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        for name in _lower_all(driver, lanes):
-            low = _lower_all(driver, lanes)[name]
+        for name in ("init", "chunk", *(f"evaluate {n}" for n in episodes)):
+            (low,) = _lower(driver, lanes, only=name).values()
             start = time.perf_counter()
             low.compile()
-            alone.setdefault(name, []).append(time.perf_counter() - start)
-        lowered = _lower_all(driver, lanes)
-        start = time.perf_counter()
-        compile_all(lowered)
-        together.append(time.perf_counter() - start)
-    med = {name: statistics.median(t) for name, t in alone.items()}
+            seconds.setdefault(name, []).append(time.perf_counter() - start)
+    med = {name: statistics.median(t) for name, t in seconds.items()}
     print(f"{config.env} / {config.method}: {len(config.seeds)} lanes, batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
     print("| program | compile s |")
     print("|---|---|")
     for name, t in med.items():
         print(f"| {name} | {t:.1f} |")
-    total, side = sum(med.values()), statistics.median(together)
-    print(f"| all, one after another | {total:.1f} |")
-    print(f"| all, side by side | {side:.1f} ({total / side:.2f}x) |")
+    print(f"| all | {sum(med.values()):.1f} |")
     return 0
 
 

@@ -17,7 +17,6 @@ Both take and return the same ``RunState`` and metrics, so the host loop in
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import math
 import time
@@ -111,20 +110,6 @@ def _collector_key(key):
     return jax.random.split(key, 5)[2]
 
 
-def compile_all(lowered: dict) -> dict:
-    """``{name: Lowered} -> {name: Compiled}``, the XLA compilations side by side.
-
-    Each program is lowered (traced) first, one after another; XLA then
-    compiles each in its own thread (it releases the GIL). Every program is
-    compiled exactly as alone, so the numbers do not change; what changes
-    is that the first compile of an MJX env, four programs each holding the
-    physics, uses every core instead of one.
-    """
-    with concurrent.futures.ThreadPoolExecutor(max_workers=len(lowered) or 1) as pool:
-        futures = {name: pool.submit(low.compile) for name, low in lowered.items()}
-        return {name: f.result() for name, f in futures.items()}
-
-
 class JaxDriver:
     """Environments stepped inside the jitted scan (gymnax, brax/MJX)."""
 
@@ -171,12 +156,10 @@ class JaxDriver:
         """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
         start = time.perf_counter()
         shapes = jax.eval_shape(self._init, lanes.hparams, lanes.keys)
-        lowered = {"init": self._init.lower(lanes.hparams, lanes.keys), "chunk": self._chunk.lower(shapes)}
-        episodes = sorted({self.config.eval_episodes, self.config.final_eval_episodes})
-        lowered.update({n: self._eval_fn(n).lower(shapes) for n in episodes})
-        compiled = compile_all(lowered)
-        self._init, self._chunk = compiled["init"], compiled["chunk"]
-        self._eval.update({n: compiled[n] for n in episodes})
+        self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
+        self._chunk = self._chunk.lower(shapes).compile()
+        for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
+            self._eval[n] = self._eval_fn(n).lower(shapes).compile()
         return time.perf_counter() - start
 
     def init(self, lanes: Lanes) -> RunState:

@@ -138,19 +138,3 @@ def test_runs_agree_across_widths(env, method, tmp_path):
     config = default_config(env, method, total_steps=2 * 8 * default_config(env, method).batch_size, eval_every=1000)
     _check_runs_agree(config, tmp_path)
 
-
-def test_programs_compiled_side_by_side_give_the_same_bits():
-    """``drivers.compile_all`` (the XLA compilations in threads) against one compile at a time."""
-    from sottac_jax.drivers import compile_all
-
-    x = jax.random.normal(jax.random.PRNGKey(0), (64, 32))
-    fns = {
-        "matmul": jax.jit(lambda a: jnp.tanh(a @ a.T).sum(axis=1)),
-        "scan": jax.jit(lambda a: jax.lax.scan(lambda c, r: (c * 0.9 + jnp.sin(r), c), a[0], a)[1]),
-        "sort": jax.jit(lambda a: jnp.sort(a, axis=0)[::3]),
-    }
-    together = compile_all({name: fn.lower(x) for name, fn in fns.items()})
-    assert set(together) == set(fns)
-    for name, fn in fns.items():
-        _assert_same_bits(together[name](x), fn.lower(x).compile()(x))
-    assert compile_all({}) == {}
