@@ -137,4 +137,3 @@ def test_runs_agree_across_widths(env, method, tmp_path):
     pytest.importorskip({"reacher": "brax", "lunarlander": "Box2D"}[env])
     config = default_config(env, method, total_steps=2 * 8 * default_config(env, method).batch_size, eval_every=1000)
     _check_runs_agree(config, tmp_path)
-

@@ -55,7 +55,7 @@ def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path):
     pytest.importorskip("brax")
     config = default_config("reacher", "acgn2", seeds=(42, 100), num_envs=4, rollout_steps=50,
                             iterations_per_chunk=2, total_steps=4 * 50 * 2 * 2, eval_episodes=4,
-                            final_eval_episodes=4, eval_every=1)
+                            final_eval_episodes=16, eval_every=1)
     summary = run_sweep(config, {"max_kl": (0.003, 0.03)}, tmp_path / "sweep", progress=False)
     assert summary["lanes"] == 4
     rows = _rows(tmp_path / "sweep" / "metrics.csv")
