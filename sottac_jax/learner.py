@@ -377,8 +377,8 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
     The actor's advantages and ``Q̂`` come from the critic just fitted to this
     batch (``advantage_critic = "updated"``, the paper's order), or from the
     critic as it was when the batch was collected (``"previous"``, as
-    published TRPO and PPO code): a critic fitted to these very returns
-    explains part of them, and the advantages it leaves are smaller.
+    published TRPO and PPO code), whose errors are not yet fitted to this
+    batch's own returns.
     """
     key, k_critic = jax.random.split(state.key)
     policy = spec.make_policy(hp)
