@@ -6,8 +6,8 @@ A run of a gymnax or brax env compiles four programs (``JaxDriver``): init
 (a reset per env), the chunk (``iterations_per_chunk`` iterations of
 rollout, critic and actor, the env's step and reset inside), and one
 evaluation per episode count (periodic and final), each with the env's step
-and reset again. This lowers each of them afresh and compiles it with the
-persistent compilation cache off, and prints the seconds of each and their
+and reset again. This lowers them (``JaxDriver.lower``) and compiles each
+with the persistent compilation cache off, and prints the seconds of each and their
 sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
 """
 
@@ -21,23 +21,6 @@ from sottac_jax.defaults import default_config
 from sottac_jax.methods import METHODS
 
 
-def _lower(driver, lanes, only: str | None = None) -> dict:
-    """The programs (``only`` that one) lowered afresh: JAX's in-memory caches are
-    cleared first, so that each is compiled again rather than found."""
-    import jax
-
-    jax.clear_caches()
-    config = driver.config
-    shapes = jax.eval_shape(driver._init_fn, lanes.hparams, lanes.keys)
-    makers = {
-        "init": lambda: driver._init_fn.lower(lanes.hparams, lanes.keys),
-        "chunk": lambda: driver._chunk.lower(shapes),
-    }
-    for n in sorted({config.eval_episodes, config.final_eval_episodes}):
-        makers[f"evaluate {n}"] = lambda n=n: driver._eval_fn(n).lower(shapes)
-    return {name: make() for name, make in makers.items() if only in (None, name)}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.bench_compile", description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="reacher", help="a gymnax or brax environment")
@@ -47,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")
+    import jax
+
     from sottac_jax import compile_cache, envs
     from sottac_jax.drivers import JaxDriver, config_lanes
 
@@ -59,14 +44,14 @@ def main(argv: list[str] | None = None) -> int:
     compile_cache.disable()
     driver = JaxDriver(config, envs.make_env(config.env))
     lanes = config_lanes(config)
-    episodes = sorted({config.eval_episodes, config.final_eval_episodes})
     seconds: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        for name in ("init", "chunk", *(f"evaluate {n}" for n in episodes)):
-            (low,) = _lower(driver, lanes, only=name).values()
+        jax.clear_caches()  # so that a repeat compiles again rather than finds the programs
+        for name, low in driver.lower(lanes).items():
             start = time.perf_counter()
             low.compile()
-            seconds.setdefault(name, []).append(time.perf_counter() - start)
+            label = name if isinstance(name, str) else f"evaluate {name}"
+            seconds.setdefault(label, []).append(time.perf_counter() - start)
     med = {name: statistics.median(t) for name, t in seconds.items()}
     print(f"{config.env} / {config.method}: {len(config.seeds)} lanes, batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")

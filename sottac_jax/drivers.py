@@ -152,14 +152,21 @@ class JaxDriver:
             self._eval[num_episodes] = self.mesh.jit(fn, (True,))
         return self._eval[num_episodes]
 
+    def lower(self, lanes: Lanes) -> dict:
+        """``{"init", "chunk", episodes: Lowered}``: the programs a run compiles for ``lanes``,
+        one evaluation per episode count (periodic and final)."""
+        shapes = jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+        lowered = {"init": self._init_fn.lower(lanes.hparams, lanes.keys), "chunk": self._chunk.lower(shapes)}
+        for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
+            lowered[n] = self._eval_fn(n).lower(shapes)
+        return lowered
+
     def compile(self, lanes: Lanes) -> float:
         """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
         start = time.perf_counter()
-        shapes = jax.eval_shape(self._init, lanes.hparams, lanes.keys)
-        self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
-        self._chunk = self._chunk.lower(shapes).compile()
-        for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
-            self._eval[n] = self._eval_fn(n).lower(shapes).compile()
+        programs = {name: low.compile() for name, low in self.lower(lanes).items()}
+        self._init, self._chunk = programs.pop("init"), programs.pop("chunk")
+        self._eval.update(programs)
         return time.perf_counter() - start
 
     def init(self, lanes: Lanes) -> RunState:

@@ -62,8 +62,7 @@ class ActorConfig:
     positive; it is unused by ``vanilla``. ``trust_region`` (static) says
     whether the step is scaled to ``max_kl`` (which may be traced) rather
     than taken as ``α Δ``; ``line_search`` adds TRPO's backtracking.
-    ``max_iters`` bounds CG iterations or is the
-    inner iteration's count. ``q_baseline = "batch_min"`` subtracts the batch
+    ``max_iters`` bounds CG iterations or is the inner iteration's count. ``q_baseline = "batch_min"`` subtracts the batch
     minimum from ACGN2's Q weights so that they are non-negative (and H2 NSD)
     without changing the rewards of the task.
     """
