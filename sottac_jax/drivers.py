@@ -17,6 +17,7 @@ Both take and return the same ``RunState`` and metrics, so the host loop in
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
 import time
@@ -61,11 +62,98 @@ class LaneMesh:
         per_device = max(2, math.ceil(lanes / self.num_devices))
         return per_device * self.num_devices
 
-    def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()):
-        """``jax.jit`` with argument ``i`` split over the lanes where ``lane_args[i]``
-        (replicated otherwise) and every output split over the lanes."""
-        shardings = tuple(self.lane if lane else self.replicated for lane in lane_args)
-        return jax.jit(fn, in_shardings=shardings, out_shardings=self.lane, donate_argnums=donate_argnums)
+    def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()) -> "LaneProgram":
+        """``fn`` compiled over the lanes: argument ``i`` split over them where
+        ``lane_args[i]`` (the same on every device otherwise), every output
+        split over them (``LaneProgram``)."""
+        return LaneProgram(self, fn, tuple(lane_args), tuple(np.atleast_1d(donate_argnums).tolist()))
+
+
+class LaneProgram:
+    """A jitted lane function laid over a ``LaneMesh``; inputs and outputs sharded over the lanes.
+
+    On one device it is ``jax.jit`` with the lane shardings. On several,
+    every device runs the one-device program over its own lanes, and the
+    outputs are assembled without a copy into arrays sharded over the lane
+    axis (``mesh.lane``). Why not one program partitioned over the mesh: on
+    XLA:CPU the partitioned program (jit shardings, ``shard_map`` and
+    ``pmap`` alike, measured) fuses differently and rounds differently from
+    the one-device program, so a lane would not give the numbers it gives on
+    one device, while the one-device program gives every lane bit for bit
+    at any width >= 2. The price is one compile per device; ``lower(...).compile()``
+    runs them side by side in threads.
+    """
+
+    def __init__(self, mesh: LaneMesh, fn, lane_args: tuple[bool, ...], donate_argnums: tuple[int, ...] = (),
+                 executables: list | None = None):
+        self.mesh, self.fn, self.lane_args, self.donate_argnums = mesh, fn, lane_args, donate_argnums
+        if mesh.num_devices == 1:
+            shardings = tuple(mesh.lane if lane else mesh.replicated for lane in lane_args)
+            self._jit = jax.jit(fn, in_shardings=shardings, out_shardings=mesh.lane, donate_argnums=donate_argnums)
+        else:
+            self._jit = jax.jit(fn, donate_argnums=donate_argnums)
+        self._executables = executables
+
+    def eval_shape(self, *args):
+        """The outputs' ``ShapeDtypeStruct`` s over all lanes."""
+        return jax.eval_shape(self.fn, *args)
+
+    def lower(self, *args) -> "LoweredLanes":
+        """The program for these arguments (arrays or ``ShapeDtypeStruct`` s over all lanes), one per device."""
+        return LoweredLanes(self, [self._jit.lower(*part) for part in self._split(args)])
+
+    def __call__(self, *args):
+        if self.mesh.num_devices == 1:
+            return (self._executables[0] if self._executables else self._jit)(*args)
+        run = self._executables or [self._jit] * self.mesh.num_devices
+        return self._assemble([f(*part) for f, part in zip(run, self._split(args))])
+
+    def _split(self, args) -> list[tuple]:
+        """Each device's arguments: its lanes of the lane arguments, the others whole."""
+        if self.mesh.num_devices == 1:
+            return [args]
+        devices = self.mesh.devices
+        if len(args) != len(self.lane_args):
+            raise TypeError(f"this lane program takes {len(self.lane_args)} arguments, got {len(args)}")
+
+        def part(x, d: int, lane: bool):
+            device = devices[d]
+            if isinstance(x, jax.ShapeDtypeStruct):
+                shape = (x.shape[0] // len(devices),) + x.shape[1:] if lane else x.shape
+                return jax.ShapeDtypeStruct(shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(device))
+            if not lane:
+                return jax.device_put(x, device)
+            if isinstance(x, jax.Array) and x.sharding == self.mesh.lane:
+                return next(s.data for s in x.addressable_shards if s.device == device)
+            k = np.shape(x)[0] // len(devices)
+            return jax.device_put(x[d * k:(d + 1) * k], device)
+
+        return [tuple(jax.tree.map(lambda x, d=d, lane=lane: part(x, d, lane), a)
+                      for a, lane in zip(args, self.lane_args)) for d in range(len(devices))]
+
+    def _assemble(self, outs: list):
+        def whole(*parts):
+            shape = (sum(p.shape[0] for p in parts),) + parts[0].shape[1:]
+            return jax.make_array_from_single_device_arrays(shape, self.mesh.lane, list(parts))
+
+        return jax.tree.map(whole, *outs)
+
+
+class LoweredLanes:
+    """A ``LaneProgram`` lowered for its arguments: one ``jax.stages.Lowered`` per device."""
+
+    def __init__(self, program: LaneProgram, lowered: list):
+        self.program, self.lowered = program, lowered
+
+    def compile(self) -> LaneProgram:
+        """The program with every device's executable compiled (in threads when there are several)."""
+        if len(self.lowered) == 1:
+            executables = [self.lowered[0].compile()]
+        else:
+            with concurrent.futures.ThreadPoolExecutor(len(self.lowered)) as pool:
+                executables = list(pool.map(lambda low: low.compile(), self.lowered))
+        p = self.program
+        return LaneProgram(p.mesh, p.fn, p.lane_args, p.donate_argnums, executables)
 
 
 class Lanes(NamedTuple):
@@ -155,7 +243,7 @@ class JaxDriver:
     def lower(self, lanes: Lanes) -> dict:
         """``{"init", "chunk", episodes: Lowered}``: the programs a run compiles for ``lanes``,
         one evaluation per episode count (periodic and final)."""
-        shapes = jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+        shapes = self._init_fn.eval_shape(lanes.hparams, lanes.keys)
         lowered = {"init": self._init_fn.lower(lanes.hparams, lanes.keys), "chunk": self._chunk.lower(shapes)}
         for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
             lowered[n] = self._eval_fn(n).lower(shapes)
@@ -174,7 +262,7 @@ class JaxDriver:
 
     def state_shapes(self, lanes: Lanes) -> RunState:
         """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s (what a checkpoint holds)."""
-        return jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+        return self._init_fn.eval_shape(lanes.hparams, lanes.keys)
 
     def restore(self, lanes: Lanes, state: RunState) -> RunState:
         """A saved ``RunState`` (host arrays) back on the lanes' devices, to continue exactly."""
@@ -235,12 +323,12 @@ class HostDriver:
     def compile(self, lanes: Lanes) -> float:
         """Start the env workers; compile init, act, update and evaluation's act for ``lanes``."""
         start = time.perf_counter()
-        shapes = jax.eval_shape(self._init, lanes.hparams, lanes.keys)
+        shapes = self._init.eval_shape(lanes.hparams, lanes.keys)
         hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
         self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
         self.collector._set_lanes(self._identity)
         traj, ep = self._batch_shapes(lanes.keys.shape[0])
-        step_keys = jax.eval_shape(self._begin, shapes)[1]
+        step_keys = self._begin.eval_shape(shapes)[1]
         view = PolicyView(shapes.policy_params, shapes.obs_stats)
         self.collector.compile(hp, view, step_keys, sorted({self.config.eval_episodes, self.config.final_eval_episodes}))
         self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
@@ -259,7 +347,7 @@ class HostDriver:
     def state_shapes(self, lanes: Lanes) -> RunState:
         """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners and
         hyperparameters (a gymnasium env cannot be saved)."""
-        learner_shapes = jax.eval_shape(self._init_fn, lanes.hparams, lanes.keys)
+        learner_shapes = self._init_fn.eval_shape(lanes.hparams, lanes.keys)
         hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
         return RunState(learner=learner_shapes, env=None, hparams=hp)
 

@@ -127,42 +127,61 @@ def test_bad_grids_exit_2_and_write_nothing(argv, message, tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-TWO_DEVICES = r"""
+ON_DEVICES = r"""
 import sys, json
 import sottac_jax, jax
-assert jax.device_count() == 2, jax.devices()
 from sottac_jax.defaults import default_config
 from sottac_jax.run import run_sweep
-kw = json.loads(sys.argv[2])
+devices, env, seeds, grid, kw = json.loads(sys.argv[2])
+assert jax.device_count() == devices, jax.devices()
 kw["critic_hidden"] = tuple(kw["critic_hidden"])
-config = default_config("cartpole", "acgn2", seeds=(42, 100, 7), **kw)
-s = run_sweep(config, {"actor_lr": (3.0, 6.0)}, sys.argv[1], progress=False)
+config = default_config(env, "acgn2", seeds=tuple(seeds), **kw)
+s = run_sweep(config, {k: tuple(v) for k, v in grid.items()}, sys.argv[1], progress=False)
 print(json.dumps({"devices": s["devices"], "lanes": s["lanes"]}))
 """
 
+# Everything a lane computes: metrics.csv but its clocks.
+CLOCKS = ("wall_s", "train_s")
 
-def test_lanes_over_two_devices(tmp_path):
-    """Six lanes (two points x three seeds) over a 2-device CPU mesh, three per device.
 
-    Measured: not bit-identical to one device (the first critic loss differs in
-    its last bits, 1e-8 relative, and runs drift from there), so this checks
-    the layout and the first iteration's values to float32 rounding.
-    """
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(tmp_path / "two"), json.dumps(TINY)],
-                          capture_output=True, text=True, env=env)
+def _on_devices(out, devices: int, env: str, seeds, grid: dict, kw: dict) -> dict:
+    flags = f"--xla_force_host_platform_device_count={devices}"
+    proc = subprocess.run([sys.executable, "-c", ON_DEVICES, str(out), json.dumps([devices, env, seeds, grid, kw])],
+                          capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": flags})
     assert proc.returncode == 0, proc.stderr
-    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"devices": 2, "lanes": 6}
-    config = default_config("cartpole", "acgn2", seeds=(42, 100, 7), **TINY)
-    one = run_sweep(config, {"actor_lr": (3.0, 6.0)}, tmp_path / "one", progress=False)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("devices, seeds, grid", [
+    (2, (42, 100, 7), {"actor_lr": (3.0, 6.0)}),  # six lanes, three per device
+    (3, (42, 100, 7, 9, 11), {}),                 # five lanes padded to six, two per device
+], ids=["2-devices", "3-devices-padded"])
+def test_lanes_over_devices_are_bit_for_bit_one_device(tmp_path, devices, seeds, grid):
+    """The lanes laid over a CPU mesh give exactly the rows and finals of one device."""
+    laid = _on_devices(tmp_path / "laid", devices, "cartpole", seeds, grid, TINY)
+    assert laid == {"devices": devices, "lanes": len(seeds) * max(1, len(grid.get("actor_lr", ())))}
+    config = default_config("cartpole", "acgn2", seeds=seeds, **TINY)
+    one = run_sweep(config, grid, tmp_path / "one", progress=False)
     assert one["devices"] == 1
-    two_rows, one_rows = _rows(tmp_path / "two" / "metrics.csv"), _rows(tmp_path / "one" / "metrics.csv")
-    assert len(two_rows) == len(one_rows) == 6 * config.num_iterations
-    for a, b in zip(two_rows, one_rows):
-        assert (a["seed"], a["iteration"], a["hp_actor_lr"]) == (b["seed"], b["iteration"], b["hp_actor_lr"])
-        if a["iteration"] == "0":
-            for column in ("critic_loss", "grad_norm", "step_norm", "mean_return"):
-                np.testing.assert_allclose(float(a[column]), float(b[column]), rtol=1e-5)
+    laid_rows = _rows(tmp_path / "laid" / "metrics.csv", drop=CLOCKS)
+    assert len(laid_rows) == one["lanes"] * config.num_iterations
+    assert laid_rows == _rows(tmp_path / "one" / "metrics.csv", drop=CLOCKS)
+    laid_summary = json.loads((tmp_path / "laid" / "summary.json").read_text())
+    finals = "points" if grid else "seeds"  # per point, or per seed of a one-point run
+    assert laid_summary[finals] == one[finals]
+
+
+@pytest.mark.slow
+def test_host_lanes_over_two_devices_are_bit_for_bit_one_device(tmp_path):
+    """The same for the host collector (LunarLander): its act and update laid over two devices."""
+    pytest.importorskip("gymnasium")
+    seeds, grid = (42, 100, 7), {"actor_lr": (3.0, 6.0)}
+    assert _on_devices(tmp_path / "laid", 2, "lunarlander", seeds, grid, TINY) == {"devices": 2, "lanes": 6}
+    one = run_sweep(default_config("lunarlander", "acgn2", seeds=seeds, **TINY), grid, tmp_path / "one",
+                    progress=False)
+    assert _rows(tmp_path / "laid" / "metrics.csv", drop=CLOCKS) == _rows(tmp_path / "one" / "metrics.csv",
+                                                                            drop=CLOCKS)
+    assert json.loads((tmp_path / "laid" / "summary.json").read_text())["points"] == one["points"]
 
 
 def test_xla_flags_of_the_user_are_kept():
