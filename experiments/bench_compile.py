@@ -9,6 +9,9 @@ evaluation per episode count (periodic and final), each with the env's step
 and reset again. This lowers them (``JaxDriver.lower``) and compiles each
 with the persistent compilation cache off, and prints the seconds of each and their
 sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
+On several devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``)
+each program is compiled once per device, side by side in threads
+(``drivers.LaneProgram``), and the lanes are padded as a run pads them.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{config.env} is stepped on the host; this measures the scan-driven envs' programs")
     compile_cache.disable()
     driver = JaxDriver(config, envs.make_env(config.env))
-    lanes = config_lanes(config)
+    lanes = config_lanes(config).pad(driver.mesh.width(len(config.seeds)))
     seconds: dict[str, list[float]] = {}
     for _ in range(args.repeats):
         jax.clear_caches()  # so that a repeat compiles again rather than finds the programs
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             label = name if isinstance(name, str) else f"evaluate {name}"
             seconds.setdefault(label, []).append(time.perf_counter() - start)
     med = {name: statistics.median(t) for name, t in seconds.items()}
-    print(f"{config.env} / {config.method}: {len(config.seeds)} lanes, batch {config.num_envs} x "
+    print(f"{config.env} / {config.method}: {len(config.seeds)} lanes on {driver.mesh.num_devices} device(s), batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
     print("| program | compile s |")
     print("|---|---|")
