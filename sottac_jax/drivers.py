@@ -118,6 +118,9 @@ class LaneProgram:
 
         def part(x, d: int, lane: bool):
             device = devices[d]
+            if lane and np.shape(x)[0] % len(devices):
+                raise ValueError(f"{np.shape(x)[0]} lanes cannot be split over {len(devices)} devices; "
+                                 "pad them to LaneMesh.width(n)")
             if isinstance(x, jax.ShapeDtypeStruct):
                 shape = (x.shape[0] // len(devices),) + x.shape[1:] if lane else x.shape
                 return jax.ShapeDtypeStruct(shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(device))
@@ -241,7 +244,7 @@ class JaxDriver:
         return self._eval[num_episodes]
 
     def lower(self, lanes: Lanes) -> dict:
-        """``{"init", "chunk", episodes: Lowered}``: the programs a run compiles for ``lanes``,
+        """``{"init", "chunk", episodes: LoweredLanes}``: the programs a run compiles for ``lanes``,
         one evaluation per episode count (periodic and final)."""
         shapes = self._init_fn.eval_shape(lanes.hparams, lanes.keys)
         lowered = {"init": self._init_fn.lower(lanes.hparams, lanes.keys), "chunk": self._chunk.lower(shapes)}
