@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
             label = name if isinstance(name, str) else f"evaluate {name}"
             seconds.setdefault(label, []).append(time.perf_counter() - start)
     med = {name: statistics.median(t) for name, t in seconds.items()}
-    print(f"{config.env} / {config.method}: {len(config.seeds)} lanes on {driver.mesh.num_devices} device(s), batch {config.num_envs} x "
+    print(f"{config.env} / {config.method}: {len(config.seeds)} lanes on {driver.mesh.num_devices} device(s), "
+          f"batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
     print("| program | compile s |")
     print("|---|---|")

@@ -66,7 +66,8 @@ class LaneMesh:
         """``fn`` compiled over the lanes: argument ``i`` split over them where
         ``lane_args[i]`` (the same on every device otherwise), every output
         split over them (``LaneProgram``)."""
-        return LaneProgram(self, fn, tuple(lane_args), tuple(np.atleast_1d(donate_argnums).tolist()))
+        donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
+        return LaneProgram(self, fn, tuple(lane_args), donate)
 
 
 class LaneProgram:

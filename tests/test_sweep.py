@@ -140,10 +140,6 @@ s = run_sweep(config, {k: tuple(v) for k, v in grid.items()}, sys.argv[1], progr
 print(json.dumps({"devices": s["devices"], "lanes": s["lanes"]}))
 """
 
-# Everything a lane computes: metrics.csv but its clocks.
-CLOCKS = ("wall_s", "train_s")
-
-
 def _on_devices(out, devices: int, env: str, seeds, grid: dict, kw: dict) -> dict:
     flags = f"--xla_force_host_platform_device_count={devices}"
     proc = subprocess.run([sys.executable, "-c", ON_DEVICES, str(out), json.dumps([devices, env, seeds, grid, kw])],
@@ -163,9 +159,9 @@ def test_lanes_over_devices_are_bit_for_bit_one_device(tmp_path, devices, seeds,
     config = default_config("cartpole", "acgn2", seeds=seeds, **TINY)
     one = run_sweep(config, grid, tmp_path / "one", progress=False)
     assert one["devices"] == 1
-    laid_rows = _rows(tmp_path / "laid" / "metrics.csv", drop=CLOCKS)
+    laid_rows = _rows(tmp_path / "laid" / "metrics.csv")
     assert len(laid_rows) == one["lanes"] * config.num_iterations
-    assert laid_rows == _rows(tmp_path / "one" / "metrics.csv", drop=CLOCKS)
+    assert laid_rows == _rows(tmp_path / "one" / "metrics.csv")
     laid_summary = json.loads((tmp_path / "laid" / "summary.json").read_text())
     finals = "points" if grid else "seeds"  # per point, or per seed of a one-point run
     assert laid_summary[finals] == one[finals]
@@ -179,8 +175,7 @@ def test_host_lanes_over_two_devices_are_bit_for_bit_one_device(tmp_path):
     assert _on_devices(tmp_path / "laid", 2, "lunarlander", seeds, grid, TINY) == {"devices": 2, "lanes": 6}
     one = run_sweep(default_config("lunarlander", "acgn2", seeds=seeds, **TINY), grid, tmp_path / "one",
                     progress=False)
-    assert _rows(tmp_path / "laid" / "metrics.csv", drop=CLOCKS) == _rows(tmp_path / "one" / "metrics.csv",
-                                                                            drop=CLOCKS)
+    assert _rows(tmp_path / "laid" / "metrics.csv") == _rows(tmp_path / "one" / "metrics.csv")
     assert json.loads((tmp_path / "laid" / "summary.json").read_text())["points"] == one["points"]
 
 
