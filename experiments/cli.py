@@ -78,6 +78,7 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
                              "critic/, perf/ scalars per seed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_compile_cache_flag(parser)
+    add_process_flags(parser)
     hints = typing.get_type_hints(TrainConfig)
     group = parser.add_argument_group(
         "hyperparameters", f"shown defaults are {where}'s (sottac_jax/defaults.py); a flag replaces them"
@@ -105,6 +106,38 @@ def add_compile_cache_flag(parser: argparse.ArgumentParser):
     parser.add_argument("--no-compile-cache", action="store_true",
                         help=f"compile everything afresh: do not read or write the persistent compilation cache "
                              f"(default folder {default_dir()}; $JAX_COMPILATION_CACHE_DIR moves it)")
+
+
+def add_process_flags(parser: argparse.ArgumentParser):
+    group = parser.add_argument_group(
+        "several processes", "one run over several processes or hosts: start the same command on each, with "
+        "--distributed under a cluster launcher (SLURM, Open MPI, ...) or the three flags below; process 0 "
+        "writes the files (sottac_jax/processes.py)")
+    group.add_argument("--distributed", action="store_true",
+                       help="join the processes the cluster launcher started (jax.distributed.initialize)")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="where process 0 listens for the others")
+    group.add_argument("--num-processes", type=int, default=None, metavar="N", help="how many processes run")
+    group.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0 to N-1")
+
+
+def join_processes(args: argparse.Namespace):
+    """Join the other processes when the flags say so (``ValueError`` if they contradict each other)."""
+    explicit = args.coordinator is not None or args.num_processes is not None or args.process_id is not None
+    if args.distributed and explicit:
+        raise ValueError("give --distributed (the launcher says who is who) or --coordinator, --num-processes "
+                         "and --process-id, not both")
+    if args.distributed or explicit:
+        from sottac_jax import processes
+
+        processes.initialize(args.coordinator, args.num_processes, args.process_id)
+
+
+def is_writer() -> bool:
+    """Whether this process writes and reports (the only one, or process 0 of several)."""
+    from sottac_jax import processes
+
+    return processes.is_writer()
 
 
 def use_compile_cache(args: argparse.Namespace):
@@ -220,7 +253,7 @@ def run_or_exit(prog: str, out: Path, start, again: str | None = None) -> tuple[
 def note_rounding(config: TrainConfig):
     """Say so when the budget is not a whole number of chunks (the run does whole chunks)."""
     run = config.num_iterations * config.batch_size
-    if run != config.total_steps:
+    if run != config.total_steps and is_writer():
         per_chunk = config.batch_size * config.iterations_per_chunk
         print(f"note: --total-steps {config.total_steps} is rounded up to {run} env steps per seed "
               f"(whole chunks of {per_chunk}); summary.json records budget_steps", file=sys.stderr)

@@ -78,7 +78,7 @@ def parse_grid(specs: list[str]) -> dict[str, tuple]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from sottac_jax import run, run_folder
+    from sottac_jax import run
     from sottac_jax.sweep import validate_grid
 
     try:
@@ -97,14 +97,14 @@ def main(argv: list[str] | None = None) -> int:
             config = cli.config_from_args(args, validate=False)
             grid = validate_grid(config, grid)
             out = Path(args.out) if args.out else cli.default_out_dir(config, prefix="sweep-")
-            run_folder.check_new_out(out, PROG)
-        cli.note_rounding(config)
+        cli.join_processes(args)
         start = run.prepare(config, grid, out, progress=not args.quiet, options=options, resume=bool(args.resume))
+        cli.note_rounding(config)
     except ValueError as err:
         parser.error(str(err))
     cli.use_compile_cache(args)
     code, summary = cli.run_or_exit(PROG, out, start)
-    if summary is None:
+    if summary is None or not cli.is_writer():
         return code
     print(f"wrote {out}: {len(summary['points'])} points x {len(config.seeds)} seeds = {summary['lanes']} lanes "
           f"on {summary['devices']} device(s)")

@@ -31,7 +31,7 @@ def build_parser(argv=None):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from sottac_jax import run, run_folder
+    from sottac_jax import run
 
     try:
         options = cli.run_options(args)
@@ -41,14 +41,14 @@ def main(argv: list[str] | None = None) -> int:
         else:
             config = cli.config_from_args(args)
             out = Path(args.out) if args.out else cli.default_out_dir(config)
-            run_folder.check_new_out(out, PROG)
-        cli.note_rounding(config)
+        cli.join_processes(args)
         start = run.prepare(config, {}, out, progress=not args.quiet, options=options, resume=bool(args.resume))
+        cli.note_rounding(config)
     except ValueError as err:
         parser.error(str(err))
     cli.use_compile_cache(args)
     code, summary = cli.run_or_exit(PROG, out, start)
-    if summary is None:
+    if summary is None or not cli.is_writer():
         return code
     print(f"wrote {out}")
     for s in summary["seeds"]:

@@ -2,8 +2,9 @@
 
 A checkpoint is one orbax step folder under ``<run>/checkpoints/<step>``
 with two items: ``state``, the leaves of the driver's ``RunState`` (every
-lane's learner, env states, keys, hyperparameters) as numpy arrays named by
-their position in the flattened tree, and ``loop``, the host loop's own
+real lane's learner, env states, keys, hyperparameters; not the padding
+lanes, so that a run resumes on any number of devices) as numpy arrays
+named by their position in the flattened tree, and ``loop``, the host loop's own
 state as JSON (chunks done, metrics rows so far, finals, lanes alive; see
 ``sottac_jax.run``). The step is the number of chunks the run has finished,
 counted over all its programs.
@@ -52,7 +53,11 @@ class Checkpointer:
             raise ValueError(f"keep must be >= 1, got {keep}")
         self.directory = Path(run_dir).absolute() / FOLDER
         self._ocp = ocp
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True)
+        # Under several processes each writes its own folder (sottac_jax.processes), alone.
+        me = jax.process_index()
+        multi = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True,
+                                               multiprocessing_options=multi)
         handlers = {"state": ocp.StandardCheckpointHandler(), "loop": ocp.JsonCheckpointHandler()}
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
 

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from sottac_jax import collectors, envs, learner
+from sottac_jax import collectors, envs, learner, processes
 from sottac_jax.episodes import EpisodeStats, EvalMetrics, Transition
 from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView, stack_hparams
 
@@ -61,6 +61,12 @@ class LaneMesh:
     def width(self, lanes: int) -> int:
         per_device = max(2, math.ceil(lanes / self.num_devices))
         return per_device * self.num_devices
+
+    def put(self, tree):
+        """Host arrays over all lanes (leading axis), split over the lanes' devices; under
+        several processes each places the lanes of its own devices."""
+        return jax.tree.map(lambda x: jax.make_array_from_callback(np.shape(x), self.lane, lambda i: np.asarray(x)[i]),
+                            tree)
 
     def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()) -> "LaneProgram":
         """``fn`` compiled over the lanes: argument ``i`` split over them where
@@ -100,17 +106,20 @@ class LaneProgram:
         return jax.eval_shape(self.fn, *args)
 
     def lower(self, *args) -> "LoweredLanes":
-        """The program for these arguments (arrays or ``ShapeDtypeStruct`` s over all lanes), one per device."""
+        """The program for these arguments (arrays or ``ShapeDtypeStruct`` s over all lanes), one per
+        device this process drives."""
         return LoweredLanes(self, [self._jit.lower(*part) for part in self._split(args)])
 
     def __call__(self, *args):
         if self.mesh.num_devices == 1:
             return (self._executables[0] if self._executables else self._jit)(*args)
-        run = self._executables or [self._jit] * self.mesh.num_devices
-        return self._assemble([f(*part) for f, part in zip(run, self._split(args))])
+        parts = self._split(args)
+        run = self._executables or [self._jit] * len(parts)
+        return self._assemble([f(*part) for f, part in zip(run, parts)])
 
     def _split(self, args) -> list[tuple]:
-        """Each device's arguments: its lanes of the lane arguments, the others whole."""
+        """The arguments of each device this process drives: its lanes of the lane
+        arguments, the others whole."""
         if self.mesh.num_devices == 1:
             return [args]
         devices = self.mesh.devices
@@ -133,11 +142,12 @@ class LaneProgram:
             return jax.device_put(x[d * k:(d + 1) * k], device)
 
         return [tuple(jax.tree.map(lambda x, d=d, lane=lane: part(x, d, lane), a)
-                      for a, lane in zip(args, self.lane_args)) for d in range(len(devices))]
+                      for a, lane in zip(args, self.lane_args)) for d, _ in processes.local_devices(devices)]
 
     def _assemble(self, outs: list):
+        # Every device holds as many lanes; under several processes only this one's are in outs.
         def whole(*parts):
-            shape = (sum(p.shape[0] for p in parts),) + parts[0].shape[1:]
+            shape = (parts[0].shape[0] * self.mesh.num_devices,) + parts[0].shape[1:]
             return jax.make_array_from_single_device_arrays(shape, self.mesh.lane, list(parts))
 
         return jax.tree.map(whole, *outs)
@@ -168,11 +178,29 @@ class Lanes(NamedTuple):
 
     def pad(self, width: int) -> "Lanes":
         """``width`` lanes: these, then copies of the first."""
-        extra = width - self.keys.shape[0]
-        if extra < 0:
-            raise ValueError(f"cannot pad {self.keys.shape[0]} lanes to {width}")
-        take = np.concatenate([np.arange(self.keys.shape[0]), np.zeros((extra,), int)])
-        return Lanes(np.asarray(self.keys)[take], HParams(*(np.asarray(x)[take] for x in self.hparams)))
+        return pad_lanes(self, width)
+
+
+def pad_lanes(tree, width: int):
+    """Host arrays of ``n`` lanes (leading axis) as ``width``: these, then copies of the first.
+
+    A padding lane runs what the first runs, bit for bit (``LaneMesh``), so
+    a state saved without its padding (``real_lanes``) comes back whole."""
+    n = np.shape(jax.tree.leaves(tree)[0])[0]
+    if width < n:
+        raise ValueError(f"cannot pad {n} lanes to {width}")
+    take = np.concatenate([np.arange(n), np.zeros((width - n,), int)])
+    return jax.tree.map(lambda x: np.asarray(x)[take], tree)
+
+
+def real_lanes(tree, n: int):
+    """The first ``n`` lanes of every leaf (host arrays or ``ShapeDtypeStruct`` s): without the padding."""
+    def first(x):
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct((n,) + x.shape[1:], x.dtype)
+        return x[:n]
+
+    return jax.tree.map(first, tree)
 
 
 @flax.struct.dataclass
@@ -270,7 +298,7 @@ class JaxDriver:
 
     def restore(self, lanes: Lanes, state: RunState) -> RunState:
         """A saved ``RunState`` (host arrays) back on the lanes' devices, to continue exactly."""
-        return jax.device_put(state, self.mesh.lane)
+        return self.mesh.put(state)
 
     def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
         return self._chunk(state)

@@ -19,7 +19,7 @@ import numpy as np
 
 from sottac_jax import run_folder
 from sottac_jax.checkpoints import Checkpointer
-from sottac_jax.drivers import LaneMesh, make_driver
+from sottac_jax.drivers import LaneMesh, make_driver, pad_lanes, real_lanes
 from sottac_jax.run import grid_points, group_lane_ids, group_lanes, groups_of, load_run
 
 EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys
@@ -69,7 +69,9 @@ def load_saved(out_dir: str | os.PathLike, step: int | None = None, devices=None
         lanes = group_lanes(points, groups[0], list(config.seeds), mesh)
         driver = make_driver(config, mesh)
         try:
-            state, loop = checkpointer.restore(step, driver.state_shapes(lanes))
+            # A checkpoint holds the real lanes, without the padding (``run._Run.save``).
+            real = real_lanes(driver.state_shapes(lanes), len(group_lane_ids(groups[0], list(config.seeds))))
+            state, loop = checkpointer.restore(step, real)
         finally:
             driver.close()
     finally:
@@ -101,7 +103,8 @@ def evaluate_run(out_dir: str | os.PathLike, step: int | None = None, episodes: 
         state = state.replace(learner=state.learner.replace(eval_key=np.asarray(keys)))
     driver = make_driver(config, saved.mesh)
     try:
-        returns = np.asarray(driver.episode_returns(driver.restore(saved.lanes, state), episodes))
+        state = driver.restore(saved.lanes, pad_lanes(state, saved.lanes.keys.shape[0]))
+        returns = np.asarray(driver.episode_returns(state, episodes))
     finally:
         driver.close()
     iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])

@@ -17,6 +17,9 @@ from its newest loadable checkpoint to exactly the files an uninterrupted
 run writes (timings aside) for the envs stepped inside JAX. Host-stepped
 envs (gymnasium) cannot be saved: a resumed run restarts them
 (``HostDriver.restore``), so its numbers differ from the resume on.
+
+Under several processes (``sottac_jax.processes``) every process runs this
+loop over all lanes' outputs, gathered, and only process 0 writes the folder.
 """
 
 from __future__ import annotations
@@ -27,7 +30,9 @@ import itertools
 import json
 import math
 import os
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -35,9 +40,9 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from sottac_jax import envs, run_folder
+from sottac_jax import envs, processes, run_folder
 from sottac_jax.config import TrainConfig
-from sottac_jax.drivers import LaneMesh, Lanes, make_driver, seed_keys
+from sottac_jax.drivers import LaneMesh, Lanes, make_driver, pad_lanes, real_lanes, seed_keys
 from sottac_jax.episodes import EvalMetrics
 from sottac_jax.interrupts import RunInterrupted, StopRequest
 from sottac_jax.learner import TRACED, HParams, IterationMetrics, stack_hparams
@@ -324,7 +329,7 @@ class _Run:
         g = next((i for i, rec in enumerate(log.groups) if not rec["done"]), len(self.groups) - 1)
         driver = make_driver(self.groups[g].config, self.mesh)
         try:
-            return driver.state_shapes(self.lanes(g))
+            return real_lanes(driver.state_shapes(self.lanes(g)), len(self.lane_ids(g)))
         finally:
             driver.close()
 
@@ -343,20 +348,26 @@ class _Run:
         })
 
     def save(self, state):
+        """A checkpoint of the current program's real lanes (the padding is a copy of the first:
+        ``pad_lanes``), so that a run resumes on any number of devices and processes."""
         step = self.log.chunks_done
         loop = {**self.log.to_json(), "config": self.config.to_dict(), "grid": {k: list(v) for k, v in self.grid.items()}}
-        self.checkpointer.save(step, state, loop)
+        state = real_lanes(processes.to_host(state), len(self.lane_ids(self.current_group())))
+        if processes.is_writer():
+            self.checkpointer.save(step, state, loop)
         self.last_save, self.last_step = time.perf_counter(), step
 
     def after_chunk(self, state):
         """A checkpoint when one is due or a signal came; then stop on the signal."""
         every = self.options.checkpoint_every
         due = every > 0 and time.perf_counter() - self.last_save >= every
-        if due or self.stop.signum is not None:
+        # Every process must save (an all-gather) and stop at the same chunk: process 0's clock and signals decide.
+        due, signum = (int(x) for x in processes.agree(np.asarray([due, self.stop.signum or 0], np.int32)))
+        if due or signum:
             self.save(state)
-        if self.stop.signum is not None:
+        if signum:
             self.write_status("interrupted")
-            raise RunInterrupted(self.stop.signum, self.out_dir, self.last_step)
+            raise RunInterrupted(signum, self.out_dir, self.last_step)
 
 
 def _provenance(mesh: LaneMesh) -> dict:
@@ -389,14 +400,17 @@ def _run_group(run: _Run, g: int, restored):
         if run.bar is not None:
             run.bar.write(f"compiled in {compile_s:.1f} s", file=sys.stderr)
         start = time.perf_counter() - rec["wall_s"]
-        state = driver.init(lanes) if restored is None else driver.restore(lanes, restored)
+        if restored is None:
+            state = driver.init(lanes)
+        else:  # a checkpoint holds the real lanes (_Run.save)
+            state = driver.restore(lanes, pad_lanes(restored, lanes.keys.shape[0]))
         alive = np.asarray(rec["alive"], bool)
         last_ev = None
         stopped = False
         for chunk in range(rec["chunk"], config.num_chunks):
             t0 = time.perf_counter()
             state, metrics = driver.chunk(state)
-            metrics = jax.tree.map(lambda x: np.asarray(x)[:n_real], metrics)
+            metrics = jax.tree.map(lambda x: x[:n_real], processes.to_host(metrics))
             t1 = time.perf_counter()
             rec["train_s"] += t1 - t0
             rows = []
@@ -415,8 +429,8 @@ def _run_group(run: _Run, g: int, restored):
             else:
                 ev = None
                 if (chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1:
-                    ev = jax.tree.map(lambda x: np.asarray(x)[:n_real],
-                                      driver.evaluate(state, config.eval_episodes))
+                    ev = processes.to_host(driver.evaluate(state, config.eval_episodes))
+                    ev = jax.tree.map(lambda x: x[:n_real], ev)
                     last_ev = ev
                 t2 = time.perf_counter()
                 log.env_steps += int(alive.sum()) * config.batch_size * k
@@ -435,7 +449,8 @@ def _run_group(run: _Run, g: int, restored):
                 break
             run.after_chunk(state)
         if not stopped and alive.any() and not rec["final"]:
-            ev = jax.tree.map(lambda x: np.asarray(x)[:n_real], driver.evaluate(state, config.final_eval_episodes))
+            ev = processes.to_host(driver.evaluate(state, config.final_eval_episodes))
+            ev = jax.tree.map(lambda x: x[:n_real], ev)
             rec["final"] = [[p, s, float(ev.stochastic_return[lane]), float(ev.greedy_return[lane])]
                             for lane, (p, s) in enumerate(lane_ids) if alive[lane]]
         rec["done"], rec["wall_s"] = True, time.perf_counter() - start
@@ -526,7 +541,10 @@ def prepare(
     options.validate()
     out_dir = Path(out_dir)
     grid = validate_grid(config, grid)
-    if not resume:
+    if processes.count() > 1 and envs.get_spec(config.env).host:
+        raise ValueError(f"{config.env} is stepped on the host, in this process: it runs on one process "
+                         f"(several processes run the envs stepped inside JAX)")
+    if not resume and processes.is_writer():
         run_folder.check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
     points = grid_points(config, grid)
     groups = groups_of(points)
@@ -558,7 +576,7 @@ def prepare(
         run.log.resumes.append(_now())
     if not run.log.groups:
         run.log.groups = [_new_group_record(len(run.lane_ids(g))) for g in range(len(groups))]
-    return lambda: _execute(run, restored, progress)
+    return lambda: _execute(run, restored, progress and processes.is_writer())
 
 
 def run_sweep(config: TrainConfig, grid: dict[str, tuple], out_dir: str | os.PathLike, **kwargs) -> dict[str, Any]:
@@ -583,6 +601,17 @@ def run_sweep(config: TrainConfig, grid: dict[str, tuple], out_dir: str | os.Pat
 
 
 def _execute(run: _Run, restored, progress: bool) -> dict[str, Any]:
+    if processes.is_writer():
+        return _execute_in(run, restored, progress)
+    # The other processes run the same host loop, writing their copy of the files where nobody reads them.
+    run.out_dir = Path(tempfile.mkdtemp(prefix=f"sottac_jax-process{processes.index()}-"))
+    try:
+        return _execute_in(run, restored, progress)
+    finally:
+        shutil.rmtree(run.out_dir, ignore_errors=True)
+
+
+def _execute_in(run: _Run, restored, progress: bool) -> dict[str, Any]:
     from sottac_jax.checkpoints import Checkpointer
 
     out_dir, groups, config = run.out_dir, run.groups, run.config
@@ -650,6 +679,7 @@ def _finish(run: _Run) -> dict:
         "train_env_steps_per_s": log.env_steps / max(train_s, 1e-9),
         "lanes": len(run.points) * len(seeds),
         "devices": mesh.num_devices,
+        "processes": processes.count(),
         "jax_version": jax.__version__,
         "device": str(mesh.devices[0]),
         "started": run.started,

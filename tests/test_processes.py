@@ -1,0 +1,106 @@
+"""One run over two processes on this machine (gloo collectives): a lane gives one process's numbers."""
+
+from __future__ import annotations
+
+import csv
+import json
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from experiments import train as train_cli
+from sottac_jax.defaults import default_config
+from sottac_jax.run import resume, run_sweep
+
+TINY = dict(num_envs=4, rollout_steps=32, iterations_per_chunk=2, eval_episodes=4, final_eval_episodes=16,
+            critic_hidden=(16, 16), eval_every=2, actor_schedule="constant")
+FLAGS = ["--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2", "--eval-episodes", "4",
+         "--final-eval-episodes", "16", "--critic-hidden", "16", "16", "--eval-every", "2",
+         "--actor-schedule", "constant"]
+STEPS = 4 * 32 * 2 * 2  # two chunks
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _two_processes(argv: list[str], timeout: float = 300) -> list[subprocess.CompletedProcess]:
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, "-m", *argv, "--coordinator", f"127.0.0.1:{port}",
+                               "--num-processes", "2", "--process-id", str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    done = []
+    for p in procs:
+        out, err = p.communicate(timeout=timeout)
+        done.append(subprocess.CompletedProcess(p.args, p.returncode, out, err))
+    return done
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_sweep_over_two_processes_is_bit_for_bit_one_process_and_resumes_on_one(tmp_path):
+    """Six lanes (two points × three seeds), three on each process's device: process 0 writes
+    the files, which are one process's; its checkpoint continues on one process exactly."""
+    seeds, grid = (42, 100, 7), {"actor_lr": (3.0, 6.0)}
+    laid = tmp_path / "laid"
+    procs = _two_processes(["experiments.sweep", "--env", "cartpole", "--method", "acgn2", "--seeds", "42", "100",
+                            "7", "--grid", "actor_lr=3,6", "--total-steps", str(STEPS), "--quiet",
+                            "--no-compile-cache", "--out", str(laid), *FLAGS])
+    for p in procs:
+        assert p.returncode == 0, p.stderr
+    assert "wrote" in procs[0].stdout and "wrote" not in procs[1].stdout  # (gloo prints its connection there)
+    summary = json.loads((laid / "summary.json").read_text())
+    assert (summary["processes"], summary["devices"], summary["lanes"]) == (2, 2, 6)
+
+    config = default_config("cartpole", "acgn2", seeds=seeds, total_steps=2 * STEPS, **TINY)
+    one = run_sweep(config, grid, tmp_path / "one", progress=False)  # four chunks in one go
+    one_rows = _rows(tmp_path / "one" / "metrics.csv")
+    laid_rows = _rows(laid / "metrics.csv")
+    assert len(laid_rows) == 6 * config.num_iterations // 2
+    two_chunks = {(r["seed"], r["iteration"], r["hp_actor_lr"]) for r in laid_rows}
+    assert laid_rows == [r for r in one_rows if (r["seed"], r["iteration"], r["hp_actor_lr"]) in two_chunks]
+
+    # The checkpoint holds the six real lanes, not a layout's padding: one process continues it.
+    resumed = resume(laid, total_steps=2 * STEPS, progress=False)
+    assert resumed["devices"] == 1
+    assert _rows(laid / "metrics.csv") == one_rows
+    assert resumed["points"] == one["points"]
+
+
+def test_a_host_stepped_env_over_two_processes_exits_2(tmp_path):
+    pytest.importorskip("gymnasium")
+    procs = _two_processes(["experiments.train", "--env", "lunarlander", "--out", str(tmp_path / "run"), "--quiet"])
+    for p in procs:
+        assert p.returncode == 2, p.stderr
+        assert "stepped on the host" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--coordinator", "127.0.0.1:1234"], "together"),
+    (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
+    (["--num-processes", "0", "--process-id", "0", "--coordinator", "h:1"], "--num-processes must be a positive"),
+    (["--distributed", "--coordinator", "127.0.0.1:1234"], "not both"),
+])
+def test_bad_process_flags_exit_2_and_write_nothing(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_cli.main(["--out", str(tmp_path / "run"), *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_process_flags_are_in_help(capsys):
+    with pytest.raises(SystemExit):
+        train_cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert all(f in out for f in ("--distributed", "--coordinator", "--num-processes", "--process-id"))
+
