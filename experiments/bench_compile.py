@@ -1,6 +1,6 @@
 """Where a scan-driven run's first compile goes: each of its programs, compiled alone.
 
-    python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1]
+    python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1] [--pieces]
 
 A run of a gymnax or brax env compiles four programs (``JaxDriver``): init
 (a reset per env), the chunk (``iterations_per_chunk`` iterations of
@@ -12,6 +12,9 @@ sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
 On several devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``)
 each program is compiled once per device, side by side in threads
 (``drivers.LaneProgram``), and the lanes are padded as a run pads them.
+``--pieces`` also compiles, each alone, the parts the chunk is made of:
+one batch's rollout (the env's step and bulk resets), the learner's update
+(critic and actor) and a reset of the envs alone.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", default="acgn2", choices=METHODS, help="actor-step rule")
     parser.add_argument("--seeds", type=int, nargs="+", default=[42, 100], help="run seeds (the lane count)")
     parser.add_argument("--repeats", type=int, default=1, help="compiles of each kind; medians are reported")
+    parser.add_argument("--pieces", action="store_true",
+                        help="also the chunk's parts alone: rollout, learner update, reset")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")
@@ -50,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     seconds: dict[str, list[float]] = {}
     for _ in range(args.repeats):
         jax.clear_caches()  # so that a repeat compiles again rather than finds the programs
-        for name, low in driver.lower(lanes).items():
+        programs = dict(driver.lower(lanes))
+        if args.pieces:
+            programs.update(_pieces(driver, lanes))
+        for name, low in programs.items():
             start = time.perf_counter()
             low.compile()
             label = name if isinstance(name, str) else f"evaluate {name}"
@@ -63,8 +71,30 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|")
     for name, t in med.items():
         print(f"| {name} | {t:.1f} |")
-    print(f"| all | {sum(med.values()):.1f} |")
+    print(f"| all (the four programs) | {sum(t for name, t in med.items() if not name.startswith('piece')):.1f} |")
     return 0
+
+
+def _pieces(driver, lanes) -> dict:
+    """The chunk's parts, each lowered alone over the lanes (one device)."""
+    import functools
+
+    import jax
+
+    from sottac_jax import collectors, learner
+
+    spec, env = driver.spec, driver.env
+    shapes = driver.state_shapes(lanes)
+    rollout = jax.vmap(lambda s: collectors.scan_rollout(spec, s.hparams, env, s.learner, s.env, s.learner.key))
+    _, traj, ep = jax.eval_shape(rollout, shapes)
+    update = jax.vmap(functools.partial(learner.update, spec))
+    reset = jax.vmap(lambda k: collectors.scan_reset(spec, env, k))
+    keys = jax.ShapeDtypeStruct(lanes.keys.shape, lanes.keys.dtype)
+    return {
+        "piece: rollout (step, bulk resets)": jax.jit(rollout).lower(shapes),
+        "piece: learner update": jax.jit(update).lower(shapes.hparams, shapes.learner, traj, ep),
+        "piece: reset alone": jax.jit(reset).lower(keys),
+    }
 
 
 if __name__ == "__main__":

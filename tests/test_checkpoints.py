@@ -210,6 +210,23 @@ def test_a_larger_budget_extends_a_complete_run_exactly(tmp_path):
     _assert_same_run(short, long)
 
 
+def test_a_one_seed_checkpoint_holds_its_real_lane_and_extends_exactly(tmp_path):
+    """A lone seed runs beside a copy of itself; the checkpoint keeps only the seed, and the
+    copy restored from it runs on exactly as before."""
+    from sottac_jax.checkpoints import Checkpointer
+
+    args = ["--quiet", "--seeds", "1"] + TINY[4:] + ["--actor-schedule", "constant"]
+    long, short = tmp_path / "long", tmp_path / "short"
+    assert cli.main(args + ["--total-steps", str(4 * 256), "--out", str(long)]) == 0
+    assert cli.main(args + ["--total-steps", str(2 * 256), "--out", str(short)]) == 0
+    ckpt = Checkpointer(short)
+    meta = ckpt._manager.item_metadata(ckpt.steps()[-1])["state"]
+    ckpt.close()
+    assert {tuple(m.shape)[0] for m in meta.values()} == {1}  # one lane, not the program's two
+    assert cli.main(["--resume", str(short), "--quiet", "--total-steps", str(4 * 256)]) == 0
+    _assert_same_run(short, long)
+
+
 def test_evaluate_loads_the_final_state(reference, capsys):
     from sottac_jax.evaluation import evaluate_run
 
