@@ -180,6 +180,29 @@ def test_humanoid_terminates_when_it_falls():
         assert out.final_obs[t, env_idx, 0] != out.obs[t, env_idx, 0]  # obs[0] is the torso height
 
 
+@pytest.mark.slow
+def test_humanoid_lanes_step_the_same_at_any_lane_count():
+    """Lanes of 32 envs (an outer vmap, as the drivers run them) give the same physics bit for bit
+    at 2 and 5 lanes as at 6 (a flat batch of another size does not: docs/results/speed.md)."""
+    env = make_env("humanoid")
+    keys = jax.random.split(jax.random.PRNGKey(0), 6 * 32).reshape(6, 32, 2)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (6, 32, 17), minval=-1.0, maxval=1.0)
+    reset, step = jax.jit(jax.vmap(jax.vmap(env.reset))), jax.jit(jax.vmap(jax.vmap(env.transition)))
+
+    def obs(lanes: int) -> np.ndarray:
+        state, _ = reset(keys[:lanes])
+        seen = []
+        for _ in range(3):
+            out = step(keys[:lanes], state, actions[:lanes])
+            state = out.state
+            seen.append(np.asarray(out.obs))
+        return np.stack(seen, axis=1)
+
+    six = obs(6)
+    for lanes in (2, 5):
+        np.testing.assert_array_equal(obs(lanes), six[:lanes])
+
+
 def _reacher_config(**overrides):
     from sottac_jax.defaults import default_config
 
