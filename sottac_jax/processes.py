@@ -42,9 +42,17 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         raise ValueError(f"--num-processes must be a positive integer, got {num_processes}")
     if process_id is not None and not 0 <= process_id < num_processes:
         raise ValueError(f"--process-id must be in [0, {num_processes}), got {process_id}")
-    # Without collectives a CPU process sees only its own devices.
+    # Without collectives a CPU process sees only its own devices (gloo is jax 0.10's default; older
+    # versions had none).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+    try:
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                                   process_id=process_id)
+    except ValueError as err:
+        if coordinator is not None:
+            raise
+        raise ValueError(f"--distributed found no cluster launcher to join ({err}); start the command under one "
+                         "(srun, mpirun, ...) or give --coordinator, --num-processes and --process-id") from None
 
 
 def count() -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -88,8 +89,11 @@ def test_a_host_stepped_env_over_two_processes_exits_2(tmp_path):
     (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
     (["--num-processes", "0", "--process-id", "0", "--coordinator", "h:1"], "--num-processes must be a positive"),
     (["--distributed", "--coordinator", "127.0.0.1:1234"], "not both"),
+    (["--distributed"], "found no cluster launcher"),
 ])
-def test_bad_process_flags_exit_2_and_write_nothing(argv, message, tmp_path, capsys):
+def test_bad_process_flags_exit_2_and_write_nothing(argv, message, tmp_path, capsys, monkeypatch):
+    for name in [n for n in os.environ if n.startswith(("SLURM_", "OMPI_", "PMI_"))]:
+        monkeypatch.delenv(name)  # no launcher for --distributed to find
     with pytest.raises(SystemExit) as exc:
         train_cli.main(["--out", str(tmp_path / "run"), *argv])
     assert exc.value.code == 2
