@@ -544,8 +544,8 @@ def prepare(
     if processes.count() > 1 and envs.get_spec(config.env).host:
         raise ValueError(f"{config.env} is stepped on the host, in this process: it runs on one process "
                          f"(several processes run the envs stepped inside JAX)")
-    if not resume and processes.is_writer():
-        run_folder.check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
+    if not resume:
+        _check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
     points = grid_points(config, grid)
     groups = groups_of(points)
     mesh = LaneMesh(devices)
@@ -577,6 +577,21 @@ def prepare(
     if not run.log.groups:
         run.log.groups = [_new_group_record(len(run.lane_ids(g))) for g in range(len(groups))]
     return lambda: _execute(run, restored, progress and processes.is_writer())
+
+
+def _check_new_out(out_dir: Path, command: str):
+    """``run_folder.check_new_out`` by process 0, whose folder it is; under several processes the
+    others raise too, rather than wait for it at the first all-gather."""
+    refused = None
+    if processes.is_writer():
+        try:
+            run_folder.check_new_out(out_dir, command)
+        except ValueError as err:
+            refused = err
+    if processes.count() > 1 and processes.agree(np.asarray([refused is not None], np.int32))[0]:
+        refused = refused or ValueError(f"process 0 refused the output folder {out_dir} (its error says why)")
+    if refused is not None:
+        raise refused
 
 
 def run_sweep(config: TrainConfig, grid: dict[str, tuple], out_dir: str | os.PathLike, **kwargs) -> dict[str, Any]:

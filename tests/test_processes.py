@@ -75,6 +75,14 @@ def test_a_sweep_over_two_processes_is_bit_for_bit_one_process_and_resumes_on_on
     assert resumed["points"] == one["points"]
 
 
+def test_an_existing_folder_stops_every_process_with_exit_2(tmp_path):
+    (tmp_path / "run").mkdir()
+    procs = _two_processes(["experiments.train", "--out", str(tmp_path / "run"), "--quiet"], timeout=120)
+    assert [p.returncode for p in procs] == [2, 2], [p.stderr for p in procs]
+    assert "already exists" in procs[0].stderr and "process 0 refused the output folder" in procs[1].stderr
+    assert list((tmp_path / "run").iterdir()) == []
+
+
 def test_a_host_stepped_env_over_two_processes_exits_2(tmp_path):
     pytest.importorskip("gymnasium")
     procs = _two_processes(["experiments.train", "--env", "lunarlander", "--out", str(tmp_path / "run"), "--quiet"])
