@@ -176,9 +176,12 @@ class HostCollector:
     come from the learner's key as the scan collector splits it.
     """
 
-    def __init__(self, spec: LearnerSpec, env, lane_jit, num_workers: int | None = None):
-        """``lane_jit(fn, lane_args)`` is the driver's ``LaneMesh.jit``."""
+    def __init__(self, spec: LearnerSpec, env, mesh, num_workers: int | None = None):
+        """``mesh`` is the driver's ``LaneMesh``: its ``jit`` compiles ``act``, and under
+        several processes this collector steps the envs of this process's lanes only
+        (``mesh.to_local`` / ``from_local`` between them and the programs)."""
         self.spec = spec
+        self.mesh = mesh
         self.env = env
         self.num_workers = num_workers
         self.timing = HostTiming()
@@ -200,16 +203,15 @@ class HostCollector:
             noise = jnp.concatenate([noise, jnp.zeros_like(noise)])
             return learner.eval_actions(spec, hp, view, obs, noise, num_episodes)
 
-        self._act = lane_jit(jax.vmap(act), (True, True, True, True))
+        self._act = mesh.jit(jax.vmap(act), (True, True, True, True))
         self._eval_act = {}
         self._eval_act_fn = eval_act
-        self._lane_jit = lane_jit
 
     def _eval_fn(self, num_episodes: int):
         if num_episodes not in self._eval_act:
             fn = jax.vmap(lambda hp, v, k, it, t, o: self._eval_act_fn(hp, v, k, it, t, o, num_episodes),
                           in_axes=(0, 0, 0, 0, None, 0))
-            self._eval_act[num_episodes] = self._lane_jit(fn, (True, True, True, True, False, True))
+            self._eval_act[num_episodes] = self.mesh.jit(fn, (True, True, True, True, False, True))
         return self._eval_act[num_episodes]
 
     def compile(self, hparams, view, step_keys, eval_episodes) -> None:
@@ -244,7 +246,8 @@ class HostCollector:
         lanes = len(position)
         copies = len(unique) != lanes
         u, n, horizon, obs_dim = len(unique), self.spec.num_envs, self.spec.rollout_steps, self.env.obs_dim
-        step_keys = np.asarray(step_keys)
+        mesh = self.mesh
+        step_keys = mesh.to_local(step_keys)
         space = self.env.action_space
         act_shape = () if space.discrete else (space.action_dim,)
         # Fresh buffers every rollout: the update may still read the last ones.
@@ -260,7 +263,8 @@ class HostCollector:
         for t in range(horizon):
             obs_buf[:, t] = obs
             time_buf[:, t] = episodes.episode_length
-            actions = np.asarray(self._act(hparams, view, obs[position] if copies else obs, step_keys[:, t]))
+            lane_obs = mesh.from_local(obs[position] if copies else obs)
+            actions = mesh.to_local(self._act(hparams, view, lane_obs, mesh.from_local(step_keys[:, t])))
             if copies:
                 actions = actions[unique]
             act_buf[:, t] = actions
@@ -297,7 +301,8 @@ class HostCollector:
         """
         t0 = time.perf_counter()
         e = num_episodes
-        eval_keys, iterations = np.asarray(eval_keys), np.asarray(iterations)
+        mesh = self.mesh
+        eval_keys, iterations = mesh.to_local((eval_keys, iterations))
         lanes = eval_keys.shape[0]
         rows = np.concatenate([identity, iterations.reshape(lanes, 1)], axis=1)
         unique, position = lane_groups(rows)
@@ -309,10 +314,11 @@ class HostCollector:
         self._ensure_envs(len(self._unique) if self._unique is not None else u)
         obs = self._vec.eval_reset(seeds).reshape(u, 2 * e, -1)
         fn = self._eval_fn(e)
+        lane_args = mesh.from_local((eval_keys, iterations))
         total = np.zeros((u, 2 * e), np.float64)
         alive = np.ones((u, 2 * e), bool)
         for t in range(self.env.max_episode_steps):
-            actions = np.asarray(fn(hparams, view, eval_keys, iterations, np.int32(t), obs[position]))[unique]
+            actions = mesh.to_local(fn(hparams, view, *lane_args, np.int32(t), mesh.from_local(obs[position])))[unique]
             obs, reward, done = self._vec.eval_step(actions.reshape((u * 2 * e,) + actions.shape[2:]))
             done = done.reshape(u, 2 * e)
             total, alive = count_eval_step(total, alive, reward.reshape(u, 2 * e), done, np.zeros_like(done), np)

@@ -68,6 +68,32 @@ class LaneMesh:
         return jax.tree.map(lambda x: jax.make_array_from_callback(np.shape(x), self.lane, lambda i: np.asarray(x)[i]),
                             tree)
 
+    def local_lanes(self, width: int) -> slice:
+        """Which of ``width`` lanes this process's devices hold (all of them on one process)."""
+        mine = [i for i, _ in processes.local_devices(self.devices)]
+        if mine != list(range(mine[0], mine[0] + len(mine))):
+            raise ValueError(f"process {processes.index()}'s devices are not one block of the lane mesh: {mine}")
+        k = width // self.num_devices
+        return slice(mine[0] * k, (mine[-1] + 1) * k)
+
+    def to_local(self, tree):
+        """This process's lanes of lane-sharded arrays, as numpy (all lanes on one process)."""
+        if processes.count() == 1:
+            return jax.tree.map(np.asarray, tree)
+
+        def mine(x):
+            shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+            return np.concatenate([np.asarray(s.data) for s in shards])
+
+        return jax.tree.map(mine, tree)
+
+    def from_local(self, tree):
+        """Host arrays of this process's lanes as lane-sharded arrays over all of them (unchanged
+        on one process, where they are all the lanes)."""
+        if processes.count() == 1:
+            return tree
+        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.lane, np.asarray(x)), tree)
+
     def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()) -> "LaneProgram":
         """``fn`` compiled over the lanes: argument ``i`` split over them where
         ``lane_args[i]`` (the same on every device otherwise), every output
@@ -325,6 +351,8 @@ class HostDriver:
     for ``rollout_steps`` steps (one call of a jitted, lane-vmapped ``act``
     per step), then one jitted ``vmap(learner.update)`` runs critic then
     actor on the batch. What a batch holds is what the scan collector gives.
+    Under several processes each steps the envs of its own devices' lanes
+    (``LaneMesh.local_lanes``), and the evaluations are all-gathered.
     """
 
     def __init__(self, config, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
@@ -332,7 +360,7 @@ class HostDriver:
         self.env = env
         self.mesh = mesh or LaneMesh()
         self.spec = LearnerSpec.from_config(config, env)
-        self.collector = collectors.HostCollector(self.spec, env, self.mesh.jit, num_workers)
+        self.collector = collectors.HostCollector(self.spec, env, self.mesh, num_workers)
         self.timing = self.collector.timing
         self._identity = None
         spec, horizon = self.spec, config.rollout_steps
@@ -357,7 +385,7 @@ class HostDriver:
         start = time.perf_counter()
         shapes = self._init.eval_shape(lanes.hparams, lanes.keys)
         hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
-        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        self._identity = self._local_identity(lanes)
         self.collector._set_lanes(self._identity)
         traj, ep = self._batch_shapes(lanes.keys.shape[0])
         step_keys = self._begin.eval_shape(shapes)[1]
@@ -371,10 +399,10 @@ class HostDriver:
     def init(self, lanes: Lanes) -> RunState:
         """Fresh learners for the lanes and freshly seeded, reset training envs."""
         state = self._init(lanes.hparams, lanes.keys)
-        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        self._identity = self._local_identity(lanes)
         # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
-        self.collector.reset(self._identity, np.asarray(lanes.keys))
-        return RunState(learner=state, env=None, hparams=jax.device_put(lanes.hparams, self.mesh.lane))
+        self.collector.reset(self._identity, self._local_keys(lanes))
+        return RunState(learner=state, env=None, hparams=self.mesh.put(lanes.hparams))
 
     def state_shapes(self, lanes: Lanes) -> RunState:
         """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners and
@@ -390,11 +418,11 @@ class HostDriver:
         and the iteration reached (``env_seeds(key, n, TRAIN_STREAM, iteration)``):
         the learners continue exactly, the episodes in progress are lost.
         """
-        ls = jax.device_put(state.learner, self.mesh.lane)
-        self._identity = collectors.lane_identity(lanes.keys, lanes.hparams)
+        ls = self.mesh.put(state.learner)
+        self._identity = self._local_identity(lanes)
         iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
-        self.collector.reset(self._identity, np.asarray(lanes.keys), iteration=iteration)
-        return RunState(learner=ls, env=None, hparams=jax.device_put(lanes.hparams, self.mesh.lane))
+        self.collector.reset(self._identity, self._local_keys(lanes), iteration=iteration)
+        return RunState(learner=ls, env=None, hparams=self.mesh.put(lanes.hparams))
 
     def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
         """One batch of every lane: ``(state with its keys advanced, Transition [L, T, N, ...], EpisodeStats [L])``."""
@@ -405,7 +433,7 @@ class HostDriver:
     def update(self, state: RunState, traj: Transition, ep: EpisodeStats) -> tuple[RunState, IterationMetrics]:
         """Critic then actor of every lane on its batch."""
         t0 = time.perf_counter()
-        ls, metrics = self._update(state.hparams, state.learner, traj, ep)
+        ls, metrics = self._update(state.hparams, state.learner, *self.mesh.from_local((traj, ep)))
         jax.block_until_ready(ls.policy_params)
         self.timing.update_s += time.perf_counter() - t0
         return state.replace(learner=ls), metrics
@@ -417,20 +445,29 @@ class HostDriver:
             state, traj, ep = self.rollout(state)
             state, metrics = self.update(state, traj, ep)
             rows.append(metrics)
-        stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs], axis=1), *rows)
+        stacked = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *processes.to_host(rows))
         return state, IterationMetrics(*stacked)
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         ls = state.learner
         view = PolicyView(ls.policy_params, ls.obs_stats)
-        return self.collector.evaluate(state.hparams, view, ls.eval_key, ls.iteration, self._identity, num_episodes)
+        mine = self.collector.evaluate(state.hparams, view, ls.eval_key, ls.iteration, self._identity, num_episodes)
+        return processes.gather_lanes(mine)
 
     def episode_returns(self, state: RunState, num_episodes: int) -> np.ndarray:
         """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
         ls = state.learner
         view = PolicyView(ls.policy_params, ls.obs_stats)
-        return self.collector.episode_returns(state.hparams, view, ls.eval_key, ls.iteration, self._identity,
-                                              num_episodes)
+        return processes.gather_lanes(self.collector.episode_returns(state.hparams, view, ls.eval_key, ls.iteration,
+                                                                     self._identity, num_episodes))
+
+    def _local_identity(self, lanes: Lanes) -> np.ndarray:
+        mine = self.mesh.local_lanes(lanes.keys.shape[0])
+        return collectors.lane_identity(np.asarray(lanes.keys)[mine], HParams(*(np.asarray(x)[mine]
+                                                                                 for x in lanes.hparams)))
+
+    def _local_keys(self, lanes: Lanes) -> np.ndarray:
+        return np.asarray(lanes.keys)[self.mesh.local_lanes(lanes.keys.shape[0])]
 
     def close(self):
         self.collector.close()

@@ -541,9 +541,6 @@ def prepare(
     options.validate()
     out_dir = Path(out_dir)
     grid = validate_grid(config, grid)
-    if processes.count() > 1 and envs.get_spec(config.env).host:
-        raise ValueError(f"{config.env} is stepped on the host, in this process: it runs on one process "
-                         f"(several processes run the envs stepped inside JAX)")
     if not resume:
         _check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
     points = grid_points(config, grid)

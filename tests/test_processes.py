@@ -83,13 +83,19 @@ def test_an_existing_folder_stops_every_process_with_exit_2(tmp_path):
     assert list((tmp_path / "run").iterdir()) == []
 
 
-def test_a_host_stepped_env_over_two_processes_exits_2(tmp_path):
+@pytest.mark.slow
+def test_host_stepped_lanes_over_two_processes_are_bit_for_bit_one_process(tmp_path):
+    """LunarLander: each process steps the gymnasium envs of its own three lanes."""
     pytest.importorskip("gymnasium")
-    procs = _two_processes(["experiments.train", "--env", "lunarlander", "--out", str(tmp_path / "run"), "--quiet"])
+    argv = ["experiments.sweep", "--env", "lunarlander", "--method", "acgn2", "--seeds", "42", "100", "7",
+            "--grid", "actor_lr=3,6", "--total-steps", str(STEPS), "--quiet", "--no-compile-cache", *FLAGS]
+    procs = _two_processes(argv + ["--out", str(tmp_path / "laid")])
     for p in procs:
-        assert p.returncode == 2, p.stderr
-        assert "stepped on the host" in p.stderr and "Traceback" not in p.stderr
-    assert not (tmp_path / "run").exists()
+        assert p.returncode == 0, p.stderr
+    config = default_config("lunarlander", "acgn2", seeds=(42, 100, 7), total_steps=STEPS, **TINY)
+    one = run_sweep(config, {"actor_lr": (3.0, 6.0)}, tmp_path / "one", progress=False)
+    assert _rows(tmp_path / "laid" / "metrics.csv") == _rows(tmp_path / "one" / "metrics.csv")
+    assert json.loads((tmp_path / "laid" / "summary.json").read_text())["points"] == one["points"]
 
 
 @pytest.mark.parametrize("argv, message", [
