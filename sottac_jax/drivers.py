@@ -70,9 +70,10 @@ class LaneMesh:
 
     def local_lanes(self, width: int) -> slice:
         """Which of ``width`` lanes this process's devices hold (all of them on one process)."""
+        owners = [d.process_index for d in self.devices]
+        if owners != sorted(owners):  # so that all-gathered lanes (in process order) are in lane order
+            raise ValueError(f"the lane mesh's devices are not in process order: {owners}")
         mine = [i for i, _ in processes.local_devices(self.devices)]
-        if mine != list(range(mine[0], mine[0] + len(mine))):
-            raise ValueError(f"process {processes.index()}'s devices are not one block of the lane mesh: {mine}")
         k = width // self.num_devices
         return slice(mine[0] * k, (mine[-1] + 1) * k)
 
