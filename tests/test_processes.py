@@ -103,16 +103,23 @@ def test_host_stepped_lanes_over_two_processes_are_bit_for_bit_one_process(tmp_p
     (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
     (["--num-processes", "0", "--process-id", "0", "--coordinator", "h:1"], "--num-processes must be a positive"),
     (["--distributed", "--coordinator", "127.0.0.1:1234"], "not both"),
-    (["--distributed"], "found no cluster launcher"),
 ])
-def test_bad_process_flags_exit_2_and_write_nothing(argv, message, tmp_path, capsys, monkeypatch):
-    for name in [n for n in os.environ if n.startswith(("SLURM_", "OMPI_", "PMI_"))]:
-        monkeypatch.delenv(name)  # no launcher for --distributed to find
+def test_bad_process_flags_exit_2_and_write_nothing(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         train_cli.main(["--out", str(tmp_path / "run"), *argv])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_distributed_without_a_launcher_exits_2(tmp_path):
+    # A fresh process: jax.distributed must start before JAX does, which this one already has.
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", "--distributed", "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "found no cluster launcher" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists()
 
 
