@@ -165,7 +165,7 @@ def lane_identity(keys, hparams: HParams) -> np.ndarray:
 
 
 class HostCollector:
-    """Every lane's gymnasium envs, stepped on the host.
+    """Every lane's gymnasium envs (under several processes, this process's lanes'), stepped on the host.
 
     Lanes that compute the same thing (the same key and hyperparameters:
     the copies that pad a lane axis) share their envs, which step once with
