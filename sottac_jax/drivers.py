@@ -386,7 +386,7 @@ class HostDriver:
         start = time.perf_counter()
         shapes = self._init.eval_shape(lanes.hparams, lanes.keys)
         hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
-        self._identity = self._local_identity(lanes)
+        self._identity = collectors.lane_identity(*self._local(lanes))
         self.collector._set_lanes(self._identity)
         traj, ep = self._batch_shapes(lanes.keys.shape[0])
         step_keys = self._begin.eval_shape(shapes)[1]
@@ -400,9 +400,10 @@ class HostDriver:
     def init(self, lanes: Lanes) -> RunState:
         """Fresh learners for the lanes and freshly seeded, reset training envs."""
         state = self._init(lanes.hparams, lanes.keys)
-        self._identity = self._local_identity(lanes)
+        mine = self._local(lanes)
+        self._identity = collectors.lane_identity(*mine)
         # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
-        self.collector.reset(self._identity, self._local_keys(lanes))
+        self.collector.reset(self._identity, mine.keys)
         return RunState(learner=state, env=None, hparams=self.mesh.put(lanes.hparams))
 
     def state_shapes(self, lanes: Lanes) -> RunState:
@@ -420,9 +421,10 @@ class HostDriver:
         the learners continue exactly, the episodes in progress are lost.
         """
         ls = self.mesh.put(state.learner)
-        self._identity = self._local_identity(lanes)
+        mine = self._local(lanes)
+        self._identity = collectors.lane_identity(*mine)
         iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
-        self.collector.reset(self._identity, self._local_keys(lanes), iteration=iteration)
+        self.collector.reset(self._identity, mine.keys, iteration=iteration)
         return RunState(learner=ls, env=None, hparams=self.mesh.put(lanes.hparams))
 
     def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
@@ -462,13 +464,10 @@ class HostDriver:
         return processes.gather_lanes(self.collector.episode_returns(state.hparams, view, ls.eval_key, ls.iteration,
                                                                      self._identity, num_episodes))
 
-    def _local_identity(self, lanes: Lanes) -> np.ndarray:
+    def _local(self, lanes: Lanes) -> Lanes:
+        """The lanes whose envs this process steps (all of them on one process)."""
         mine = self.mesh.local_lanes(lanes.keys.shape[0])
-        return collectors.lane_identity(np.asarray(lanes.keys)[mine], HParams(*(np.asarray(x)[mine]
-                                                                                 for x in lanes.hparams)))
-
-    def _local_keys(self, lanes: Lanes) -> np.ndarray:
-        return np.asarray(lanes.keys)[self.mesh.local_lanes(lanes.keys.shape[0])]
+        return jax.tree.map(lambda x: np.asarray(x)[mine], lanes)
 
     def close(self):
         self.collector.close()
