@@ -17,7 +17,6 @@ Both take and return the same ``RunState`` and metrics, so the host loop in
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import math
 import time
@@ -29,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from sottac_jax import collectors, envs, learner, processes
+from sottac_jax import collectors, device_copies, envs, learner, processes
 from sottac_jax.episodes import EpisodeStats, EvalMetrics, Transition
 from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView, stack_hparams
 
@@ -53,6 +52,22 @@ class LaneMesh:
         self.mesh = jax.sharding.Mesh(np.asarray(self.devices), (LANE_AXIS,))
         self.lane = NamedSharding(self.mesh, PartitionSpec(LANE_AXIS))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
+
+    @classmethod
+    def for_lanes(cls, lanes: int, devices=None) -> "LaneMesh":
+        """The mesh for programs of up to ``lanes`` real lanes: ``devices`` when given; otherwise
+        from each process the same number of its devices, as many as hold two real lanes each
+        (at least one). More devices would only run padding lanes (a lone seed on two devices
+        is four lanes, two of them copies), and each takes memory and a load of every
+        program (``device_copies``)."""
+        if devices is None:
+            by_process: dict[int, list] = {}
+            for d in jax.devices():
+                by_process.setdefault(d.process_index, []).append(d)
+            fewest = min(len(ds) for ds in by_process.values())
+            k = max(1, min(fewest, lanes // (2 * len(by_process))))
+            devices = [d for p in sorted(by_process) for d in by_process[p][:k]]
+        return cls(devices)
 
     @property
     def num_devices(self) -> int:
@@ -135,7 +150,8 @@ class LaneProgram:
     def lower(self, *args) -> "LoweredLanes":
         """The program for these arguments (arrays or ``ShapeDtypeStruct`` s over all lanes), one per
         device this process drives."""
-        return LoweredLanes(self, [self._jit.lower(*part) for part in self._split(args)])
+        devices = [d for _, d in processes.local_devices(self.mesh.devices)]
+        return LoweredLanes(self, [self._jit.lower(*part) for part in self._split(args)], devices)
 
     def __call__(self, *args):
         if self.mesh.num_devices == 1:
@@ -181,18 +197,16 @@ class LaneProgram:
 
 
 class LoweredLanes:
-    """A ``LaneProgram`` lowered for its arguments: one ``jax.stages.Lowered`` per device."""
+    """A ``LaneProgram`` lowered for its arguments: one ``jax.stages.Lowered`` per device this
+    process drives (``devices``, in the same order)."""
 
-    def __init__(self, program: LaneProgram, lowered: list):
-        self.program, self.lowered = program, lowered
+    def __init__(self, program: LaneProgram, lowered: list, devices: list):
+        self.program, self.lowered, self.devices = program, lowered, devices
 
     def compile(self) -> LaneProgram:
-        """The program with every device's executable compiled (in threads when there are several)."""
-        if len(self.lowered) == 1:
-            executables = [self.lowered[0].compile()]
-        else:
-            with concurrent.futures.ThreadPoolExecutor(len(self.lowered)) as pool:
-                executables = list(pool.map(lambda low: low.compile(), self.lowered))
+        """The program with every device's executable: the first device's compiled, loaded again
+        for the others (``device_copies``)."""
+        executables = device_copies.compile_all(self.lowered, self.devices)
         p = self.program
         return LaneProgram(p.mesh, p.fn, p.lane_args, p.donate_argnums, executables)
 
@@ -263,7 +277,7 @@ class JaxDriver:
     def __init__(self, config, env, mesh: LaneMesh | None = None):
         self.config = config
         self.env = env
-        self.mesh = mesh or LaneMesh()
+        self.mesh = mesh or LaneMesh.for_lanes(len(config.seeds))
         self.spec = LearnerSpec.from_config(config, env)
         spec, k = self.spec, config.iterations_per_chunk
 
@@ -359,7 +373,7 @@ class HostDriver:
     def __init__(self, config, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
         self.config = config
         self.env = env
-        self.mesh = mesh or LaneMesh()
+        self.mesh = mesh or LaneMesh.for_lanes(len(config.seeds))
         self.spec = LearnerSpec.from_config(config, env)
         self.collector = collectors.HostCollector(self.spec, env, self.mesh, num_workers)
         self.timing = self.collector.timing

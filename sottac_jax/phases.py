@@ -39,8 +39,8 @@ def _median_time(fn, repeats: int) -> float:
 
 def phase_seconds(config, repeats: int = 5, devices=None) -> dict[str, float]:
     """Median seconds of one iteration's ``rollout``, ``critic``, ``actor`` and ``update`` (all lanes)."""
-    mesh = LaneMesh(devices)
     seeds = seed_lanes(config.seeds)
+    mesh = LaneMesh.for_lanes(len(seeds), devices)
     lanes = config_lanes(config, seeds).pad(mesh.width(len(seeds)))
     driver = make_driver(config, mesh)
     spec = driver.spec

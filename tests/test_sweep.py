@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -157,7 +158,7 @@ def test_lanes_over_devices_are_bit_for_bit_one_device(tmp_path, devices, seeds,
     laid = _on_devices(tmp_path / "laid", devices, "cartpole", seeds, grid, TINY)
     assert laid == {"devices": devices, "lanes": len(seeds) * max(1, len(grid.get("actor_lr", ())))}
     config = default_config("cartpole", "acgn2", seeds=seeds, **TINY)
-    one = run_sweep(config, grid, tmp_path / "one", progress=False)
+    one = run_sweep(config, grid, tmp_path / "one", progress=False, devices=jax.local_devices()[:1])
     assert one["devices"] == 1
     laid_rows = _rows(tmp_path / "laid" / "metrics.csv")
     assert len(laid_rows) == one["lanes"] * config.num_iterations
@@ -174,7 +175,7 @@ def test_host_lanes_over_two_devices_are_bit_for_bit_one_device(tmp_path):
     seeds, grid = (42, 100, 7), {"actor_lr": (3.0, 6.0)}
     assert _on_devices(tmp_path / "laid", 2, "lunarlander", seeds, grid, TINY) == {"devices": 2, "lanes": 6}
     one = run_sweep(default_config("lunarlander", "acgn2", seeds=seeds, **TINY), grid, tmp_path / "one",
-                    progress=False)
+                    progress=False, devices=jax.local_devices()[:1])
     assert _rows(tmp_path / "laid" / "metrics.csv") == _rows(tmp_path / "one" / "metrics.csv")
     assert json.loads((tmp_path / "laid" / "summary.json").read_text())["points"] == one["points"]
 

@@ -1,0 +1,94 @@
+"""A device per core by default, and a lane program compiled once for all of its devices."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+# Runs in a fresh process on two CPU devices: a lane program over both, compiled
+# through ``LoweredLanes.compile``; prints how many XLA compiles and cache hits
+# that took, and whether each device's outputs are bit for bit those of the
+# device's own compile.
+PROGRAM = r"""
+import json, sys
+import sottac_jax, jax, jax.numpy as jnp, numpy as np
+from sottac_jax.drivers import LaneMesh
+
+cache = sys.argv[1]
+if cache != "off":
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+counts = {"compiles": 0, "hits": 0}
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, _s, **_: counts.__setitem__("compiles", counts["compiles"] + (name == "/jax/core/compile/backend_compile_duration")))
+jax.monitoring.register_event_listener(
+    lambda name, **_: counts.__setitem__("hits", counts["hits"] + (name == "/jax/compilation_cache/cache_hits")))
+
+def lane(x, w):
+    def body(h, _):
+        h = jnp.tanh(h @ w) + 0.1 * jnp.sin(h)
+        return h, h.sum()
+    return jax.lax.scan(body, x, None, length=50)[1]
+
+mesh = LaneMesh(jax.devices()[:2])
+program = mesh.jit(jax.vmap(lane, (0, None)), (True, False))
+x = np.linspace(-1.0, 1.0, 4 * 8 * 16, dtype=np.float32).reshape(4, 8, 16)
+w = np.linspace(-0.3, 0.3, 16 * 16, dtype=np.float32).reshape(16, 16)
+lowered = program.lower(x, w)
+before = dict(counts)
+compiled = lowered.compile()
+took = {k: counts[k] - before[k] for k in counts}
+took["compiles"] -= took["hits"]  # JAX times a load from the cache as a compile too
+out = np.asarray(compiled(x, w))
+own = [np.asarray(jax.jit(jax.vmap(lane, (0, None))).lower(*part).compile()(*part)) for part in program._split((x, w))]
+placed = [str(jax.tree.leaves(e.input_shardings)[0]._device) for e in compiled._executables]
+print(json.dumps({**took, "same": bool(np.array_equal(out, np.concatenate(own))), "placed": placed}))
+"""
+
+
+def _run(code: str, *args, env: dict) -> str:
+    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def _env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES",
+                                                           "JAX_COMPILATION_CACHE_DIR")}
+    return {**env, **extra}
+
+
+def test_one_cpu_device_per_usable_core_unless_the_user_chose():
+    code = "import os, sottac_jax, jax; print(jax.device_count(), len(os.sched_getaffinity(0)))"
+    devices, cores = map(int, _run(code, env=_env()).split())
+    assert devices == cores
+    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="3")).split()[0] == "3"
+    flags = "--xla_force_host_platform_device_count=3"
+    assert _run(code, env=_env(XLA_FLAGS=flags)).split()[0] == "3"
+    set_first = "import jax; jax.config.update('jax_num_cpu_devices', 1); " + code.replace("import os, ", "import os; import ")
+    assert _run(set_first, env=_env()).split()[0] == "1"
+
+
+def test_without_the_cache_the_second_device_loads_the_first_ones_executable():
+    got = json.loads(_run(PROGRAM, "off", env=_env(JAX_NUM_CPU_DEVICES="2")))
+    assert got["compiles"] == 1, got  # one XLA compile for two devices
+    assert got["same"], got
+    assert got["placed"] == ["cpu:0", "cpu:1"], got
+
+
+def test_with_the_cache_both_devices_share_one_entry(tmp_path):
+    first = json.loads(_run(PROGRAM, str(tmp_path), env=_env(JAX_NUM_CPU_DEVICES="2")))
+    assert (first["compiles"], first["hits"], first["same"]) == (1, 1, True), first
+    again = json.loads(_run(PROGRAM, str(tmp_path), env=_env(JAX_NUM_CPU_DEVICES="2")))
+    assert (again["compiles"], again["hits"], again["same"]) == (0, 2, True), again
+
+
+@pytest.mark.parametrize("lanes, devices", [(1, 1), (3, 1), (5, 2), (80, 2)])
+def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes(lanes, devices):
+    code = ("import sys, sottac_jax, jax; from sottac_jax.drivers import LaneMesh; "
+            "print(LaneMesh.for_lanes(int(sys.argv[1])).num_devices)")
+    assert _run(code, str(lanes), env=_env(JAX_NUM_CPU_DEVICES="2")) == str(devices)
