@@ -54,20 +54,29 @@ class LaneMesh:
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
 
     @classmethod
-    def for_lanes(cls, lanes: int, devices=None) -> "LaneMesh":
+    def for_lanes(cls, lanes: int, devices=None, side_by_side: bool = True) -> "LaneMesh":
         """The mesh for programs of up to ``lanes`` real lanes: ``devices`` when given; otherwise
         from each process the same number of its devices, as many as hold two real lanes each
-        (at least one). More devices would only run padding lanes (a lone seed on two devices
-        is four lanes, two of them copies), and each takes memory and a load of every
-        program (``device_copies``)."""
+        (at least one; one CPU device where the env's programs must not run
+        ``side_by_side``, ``EnvSpec``). More devices would only run padding lanes (a lone
+        seed on two devices is four lanes, two of them copies), and each takes memory and
+        a load of every program (``device_copies``)."""
         if devices is None:
             by_process: dict[int, list] = {}
             for d in jax.devices():
                 by_process.setdefault(d.process_index, []).append(d)
             fewest = min(len(ds) for ds in by_process.values())
             k = max(1, min(fewest, lanes // (2 * len(by_process))))
+            if not side_by_side and jax.devices()[0].platform == "cpu":
+                k = 1
             devices = [d for p in sorted(by_process) for d in by_process[p][:k]]
         return cls(devices)
+
+    @classmethod
+    def for_config(cls, config, lanes: int | None = None, devices=None) -> "LaneMesh":
+        """``for_lanes`` for a run of ``config``: ``lanes`` real lanes (default: one per seed)."""
+        return cls.for_lanes(len(config.seeds) if lanes is None else lanes, devices,
+                             envs.get_spec(config.env).side_by_side)
 
     @property
     def num_devices(self) -> int:
@@ -277,7 +286,7 @@ class JaxDriver:
     def __init__(self, config, env, mesh: LaneMesh | None = None):
         self.config = config
         self.env = env
-        self.mesh = mesh or LaneMesh.for_lanes(len(config.seeds))
+        self.mesh = mesh or LaneMesh.for_config(config)
         self.spec = LearnerSpec.from_config(config, env)
         spec, k = self.spec, config.iterations_per_chunk
 
@@ -373,7 +382,7 @@ class HostDriver:
     def __init__(self, config, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
         self.config = config
         self.env = env
-        self.mesh = mesh or LaneMesh.for_lanes(len(config.seeds))
+        self.mesh = mesh or LaneMesh.for_config(config)
         self.spec = LearnerSpec.from_config(config, env)
         self.collector = collectors.HostCollector(self.spec, env, self.mesh, num_workers)
         self.timing = self.collector.timing

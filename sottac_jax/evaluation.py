@@ -65,7 +65,7 @@ def load_saved(out_dir: str | os.PathLike, step: int | None = None, devices=None
             step = steps[-1]
         elif step not in steps:
             raise ValueError(f"no checkpoint {step} in {out_dir}; there are: {', '.join(map(str, steps))}")
-        mesh = LaneMesh.for_lanes(len(groups[0].points) * len(config.seeds), devices)
+        mesh = LaneMesh.for_config(config, len(groups[0].points) * len(config.seeds), devices)
         lanes = group_lanes(points, groups[0], list(config.seeds), mesh)
         driver = make_driver(config, mesh)
         try:

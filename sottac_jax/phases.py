@@ -40,7 +40,7 @@ def _median_time(fn, repeats: int) -> float:
 def phase_seconds(config, repeats: int = 5, devices=None) -> dict[str, float]:
     """Median seconds of one iteration's ``rollout``, ``critic``, ``actor`` and ``update`` (all lanes)."""
     seeds = seed_lanes(config.seeds)
-    mesh = LaneMesh.for_lanes(len(seeds), devices)
+    mesh = LaneMesh.for_config(config, len(seeds), devices)
     lanes = config_lanes(config, seeds).pad(mesh.width(len(seeds)))
     driver = make_driver(config, mesh)
     spec = driver.spec

@@ -545,7 +545,7 @@ def prepare(
         _check_new_out(out_dir, "python -m experiments." + ("sweep" if grid else "train"))
     points = grid_points(config, grid)
     groups = groups_of(points)
-    mesh = LaneMesh.for_lanes(max(len(g.points) for g in groups) * len(config.seeds), devices)
+    mesh = LaneMesh.for_config(config, max(len(g.points) for g in groups) * len(config.seeds), devices)
     run = _Run(config=config, grid=grid, points=points, groups=groups, out_dir=out_dir, mesh=mesh,
                options=options, log=_Log(), started=_now(), progress_fn=progress_fn)
     restored = None

@@ -1,4 +1,4 @@
-"""The XLA:CPU settings: a seed's lane of a vmap independent of its width; a device per core.
+"""The XLA:CPU setting that makes a seed's lane of a vmap independent of its width.
 
 XLA:CPU (jaxlib 0.10) hands large reductions to YNNPACK (``__ynn_fusion``),
 whose summation order depends on the whole array's size, batch dimension
@@ -11,17 +11,9 @@ XLA's own reduction emitter sums each lane in one order at every width, so
 YNNPACK's reduce fusion is switched off; its dot and elementwise fusions stay
 (batched dots were measured lane-for-lane identical at widths 2 to 6).
 
-It also gives JAX one CPU device per core this process may use
-(``jax_num_cpu_devices``), where the user has not chosen a number
-(``JAX_NUM_CPU_DEVICES`` or ``--xla_force_host_platform_device_count``).
-XLA:CPU runs a program like the chunk on about one core, so one device
-leaves the others idle; the lane programs run one copy per device, each on
-its own lanes (``drivers.LaneMesh.for_lanes``: only as many devices as hold
-two real lanes), and a lane gives the same numbers on any number of devices.
-
-``XLA_FLAGS`` and the device count are read once, when the first
-computation starts the CPU backend, so this module must run before that:
-``sottac_jax`` imports it first. A setting the user already made is left alone.
+``XLA_FLAGS`` is read once, when the first computation starts the CPU
+backend, so this module must run before that: ``sottac_jax`` imports it
+first. A flag the user already set for this option is left alone.
 """
 
 from __future__ import annotations
@@ -59,32 +51,3 @@ def apply_flag() -> bool:
 
 
 IN_EFFECT = apply_flag()
-
-
-def cpu_devices_chosen() -> bool:
-    """Whether the user set the number of CPU devices (environment or ``XLA_FLAGS``)."""
-    return bool(os.environ.get("JAX_NUM_CPU_DEVICES")) or (
-        "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""))
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-def apply_device_count() -> int | None:
-    """One CPU device per usable core unless the user chose; the number set, or ``None``."""
-    if cpu_devices_chosen():
-        return None
-    import jax
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized() or jax.config.jax_num_cpu_devices >= 0:
-        return None
-    jax.config.update("jax_num_cpu_devices", usable_cores())
-    return usable_cores()
-
-
-DEVICES_SET = apply_device_count()

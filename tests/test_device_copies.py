@@ -1,4 +1,4 @@
-"""A device per core by default, and a lane program compiled once for all of its devices."""
+"""A lane program compiled once for all of its CPU devices; a mesh of as many devices as it needs."""
 
 from __future__ import annotations
 
@@ -62,17 +62,6 @@ def _env(**extra) -> dict:
     return {**env, **extra}
 
 
-def test_one_cpu_device_per_usable_core_unless_the_user_chose():
-    code = "import os, sottac_jax, jax; print(jax.device_count(), len(os.sched_getaffinity(0)))"
-    devices, cores = map(int, _run(code, env=_env()).split())
-    assert devices == cores
-    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="3")).split()[0] == "3"
-    flags = "--xla_force_host_platform_device_count=3"
-    assert _run(code, env=_env(XLA_FLAGS=flags)).split()[0] == "3"
-    set_first = "import jax; jax.config.update('jax_num_cpu_devices', 1); " + code.replace("import os, ", "import os; import ")
-    assert _run(set_first, env=_env()).split()[0] == "1"
-
-
 def test_without_the_cache_the_second_device_loads_the_first_ones_executable():
     got = json.loads(_run(PROGRAM, "off", env=_env(JAX_NUM_CPU_DEVICES="2")))
     assert got["compiles"] == 1, got  # one XLA compile for two devices
@@ -87,8 +76,18 @@ def test_with_the_cache_both_devices_share_one_entry(tmp_path):
     assert (again["compiles"], again["hits"], again["same"]) == (0, 2, True), again
 
 
-@pytest.mark.parametrize("lanes, devices", [(1, 1), (3, 1), (5, 2), (80, 2)])
-def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes(lanes, devices):
+@pytest.mark.parametrize("lanes, side_by_side, devices", [(1, True, 1), (3, True, 1), (5, True, 2), (80, True, 2),
+                                                      (80, False, 1)])
+def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes(lanes, side_by_side, devices):
+    """And one CPU device for an env whose programs must not run side by side (MJX's)."""
     code = ("import sys, sottac_jax, jax; from sottac_jax.drivers import LaneMesh; "
-            "print(LaneMesh.for_lanes(int(sys.argv[1])).num_devices)")
-    assert _run(code, str(lanes), env=_env(JAX_NUM_CPU_DEVICES="2")) == str(devices)
+            "print(LaneMesh.for_lanes(int(sys.argv[1]), side_by_side=sys.argv[2] == 'True').num_devices)")
+    assert _run(code, str(lanes), str(side_by_side), env=_env(JAX_NUM_CPU_DEVICES="2")) == str(devices)
+
+
+def test_an_mjx_run_takes_one_cpu_device():
+    code = ("import sottac_jax, jax; from sottac_jax.drivers import LaneMesh; "
+            "from sottac_jax.defaults import default_config; "
+            "print(LaneMesh.for_config(default_config('humanoid', 'trpo', seeds=tuple(range(8)))).num_devices, "
+            "LaneMesh.for_config(default_config('cartpole', 'acgn2', seeds=tuple(range(8)))).num_devices)")
+    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="2")).split() == ["1", "2"]

@@ -58,6 +58,7 @@ ENVS: dict[str, EnvSpec] = {
         make=lambda: _adapter("brax").make("reacher", name="reacher", episode_length=50),
         policy="gaussian_mlp",
         return_threshold=None,
+        side_by_side=False,
         description="brax/MJX reacher, 50-step episodes (as gymnasium Reacher-v5)",
         q_baseline_reason="every reward is negative (distance and control costs), so every Q is: "
         "Q̂ shifted so the batch minimum is 0",
@@ -67,6 +68,7 @@ ENVS: dict[str, EnvSpec] = {
         make=lambda: _adapter("brax").make("humanoid", name="humanoid", episode_length=1000),
         policy="gaussian_mlp",
         return_threshold=None,
+        side_by_side=False,
         description="brax/MJX humanoid, 1000-step episodes",
         q_baseline_reason="+5 a step for staying upright makes Q mostly positive, but control costs "
         "and falls can push Q̂ below 0: Q̂ shifted so the batch minimum is 0",
@@ -99,6 +101,7 @@ def get_spec(name: str) -> EnvSpec:
             policy="gaussian_mlp" if prefix == "brax" else "auto",
             return_threshold=None,
             host=prefix == "gymnasium",
+            side_by_side=prefix != "brax",
             description=f"{prefix} {env_id}",
         )
     raise ValueError(f"unknown environment {name!r}; valid: {valid_names()}")

@@ -89,7 +89,11 @@ class EnvSpec:
     the host (gymnasium) rather than inside the jitted scan. ``q_baseline``
     is ACGN2's default shift of its ``Q̂`` weights, which must be
     non-negative for ``H2`` to be negative semi-definite (paper §3.2);
-    ``q_baseline_reason`` says why it suits the env.
+    ``q_baseline_reason`` says why it suits the env. ``side_by_side`` is
+    whether its programs may run at once on several CPU devices: not MJX's,
+    whose batched Cholesky calls on two devices at once deadlock XLA:CPU's
+    shared thread pool (measured: a Humanoid sweep on two CPU devices hung at
+    its first chunk), so a run of it takes one CPU device (``LaneMesh.for_lanes``).
     """
 
     name: str
@@ -97,6 +101,7 @@ class EnvSpec:
     policy: str
     return_threshold: float | None
     host: bool = False
+    side_by_side: bool = True
     description: str = ""
     q_baseline: str = "batch_min"
     q_baseline_reason: str = "rewards of unknown sign: Q̂ shifted so the batch minimum is 0"
