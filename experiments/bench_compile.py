@@ -9,9 +9,10 @@ evaluation per episode count (periodic and final), each with the env's step
 and reset again. This lowers them (``JaxDriver.lower``) and compiles each
 with the persistent compilation cache off, and prints the seconds of each and their
 sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
-On several devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``)
-each program is compiled once per device, side by side in threads
-(``drivers.LaneProgram``), and the lanes are padded as a run pads them.
+On several CPU devices (``JAX_NUM_CPU_DEVICES=2``) the run's mesh is used
+(``LaneMesh.for_config``: as many devices as hold two lanes each), each program
+is compiled once and loaded for the other devices (``device_copies``), and the
+lanes are padded as a run pads them.
 ``--pieces`` also compiles, each alone, the parts the chunk is made of:
 one batch's rollout (the env's step and bulk resets), the learner's update
 (critic and actor) and a reset of the envs alone.

@@ -8,7 +8,10 @@ and a sweep of ``--points`` values of ``actor_lr`` (the default's × 0.5 … × 
 log-spaced) × the same seeds (``run_sweep``: points × seeds lanes in one
 program), into a temporary folder. Prints per run the compile time and the
 steady-state env-steps/s summed over all lanes (compilation excluded), then
-medians, the sweep/train ratio and the process's peak RSS after each.
+medians, the sweep/train ratio and the process's peak RSS after each. The
+CPU devices are those the commands give the env (``cli.use_cpu_cores``: one
+per core for gymnax envs; ``JAX_NUM_CPU_DEVICES`` chooses), and each run's
+row says how many it took.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import cli
 from sottac_jax.config import PAPER_SEEDS
 from sottac_jax.defaults import default_config
 from sottac_jax.methods import METHODS
@@ -42,21 +46,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     seeds = tuple(PAPER_SEEDS[: args.seeds]) + tuple(range(max(0, args.seeds - len(PAPER_SEEDS))))
     config = default_config(args.env, args.method, seeds=seeds, total_steps=args.total_steps).validate()
+    cli.use_cpu_cores(config)  # the CPU devices the commands give this env
     lrs = tuple(float(x) for x in np.round(config.actor_lr * np.geomspace(0.5, 2.0, args.points), 6))
     print(f"{config.env} / {config.method}: {len(seeds)} seeds; sweep {args.points} actor_lr x {len(seeds)} seeds "
           f"= {args.points * len(seeds)} lanes; {config.num_iterations * config.batch_size} env steps per lane")
-    print("| run | lanes | compile s | wall s | env-steps/s (all lanes) | peak RSS MiB |")
-    print("|---|---|---|---|---|---|")
+    print("| run | lanes | devices | compile s | wall s | env-steps/s (all lanes) | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|")
     train, sweep = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
             s = run_experiment(config, Path(tmp) / f"train{r}", progress=False)
             train.append(s)
-            print(f"| train {r} | {s['lanes']} | {s['compile_s']:.1f} | {s['wall_s']:.2f} | "
+            print(f"| train {r} | {s['lanes']} | {s['devices']} | {s['compile_s']:.1f} | {s['wall_s']:.2f} | "
                   f"{s['env_steps_per_s']:,.0f} | {_rss_mib():,.0f} |")
             s = run_sweep(config, {"actor_lr": lrs}, Path(tmp) / f"sweep{r}", progress=False)
             sweep.append(s)
-            print(f"| sweep {r} | {s['lanes']} | {s['compile_s']:.1f} | {s['wall_s']:.2f} | "
+            print(f"| sweep {r} | {s['lanes']} | {s['devices']} | {s['compile_s']:.1f} | {s['wall_s']:.2f} | "
                   f"{s['env_steps_per_s']:,.0f} | {_rss_mib():,.0f} |")
     t = statistics.median(s["env_steps_per_s"] for s in train)
     w = statistics.median(s["env_steps_per_s"] for s in sweep)

@@ -121,6 +121,16 @@ def add_process_flags(parser: argparse.ArgumentParser):
     group.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0 to N-1")
 
 
+def use_cpu_cores(config: TrainConfig):
+    """One CPU device per core (``xla_cpu.use_cores``) for an env stepped inside the jitted scan
+    whose programs may run side by side; host-stepped envs and MJX keep one."""
+    from sottac_jax import envs, xla_cpu
+
+    spec = envs.get_spec(config.env)
+    if spec.side_by_side and not spec.host:
+        xla_cpu.use_cores()
+
+
 def join_processes(args: argparse.Namespace):
     """Join the other processes when the flags say so (``ValueError`` if they contradict each other)."""
     explicit = args.coordinator is not None or args.num_processes is not None or args.process_id is not None

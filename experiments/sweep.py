@@ -97,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             config = cli.config_from_args(args, validate=False)
             grid = validate_grid(config, grid)
             out = Path(args.out) if args.out else cli.default_out_dir(config, prefix="sweep-")
+        cli.use_cpu_cores(config)
         cli.join_processes(args)
         start = run.prepare(config, grid, out, progress=not args.quiet, options=options, resume=bool(args.resume))
         cli.note_rounding(config)

@@ -41,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             config = cli.config_from_args(args)
             out = Path(args.out) if args.out else cli.default_out_dir(config)
+        cli.use_cpu_cores(config)
         cli.join_processes(args)
         start = run.prepare(config, {}, out, progress=not args.quiet, options=options, resume=bool(args.resume))
         cli.note_rounding(config)

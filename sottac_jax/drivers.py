@@ -138,8 +138,8 @@ class LaneProgram:
     ``pmap`` alike, measured) fuses differently and rounds differently from
     the one-device program, so a lane would not give the numbers it gives on
     one device, while the one-device program gives every lane bit for bit
-    at any width >= 2. The price is one compile per device; ``lower(...).compile()``
-    runs them side by side in threads.
+    at any width >= 2. XLA compiles the program once, for the first device;
+    the others load that executable (``device_copies``).
     """
 
     def __init__(self, mesh: LaneMesh, fn, lane_args: tuple[bool, ...], donate_argnums: tuple[int, ...] = (),

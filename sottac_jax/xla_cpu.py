@@ -51,3 +51,35 @@ def apply_flag() -> bool:
 
 
 IN_EFFECT = apply_flag()
+
+
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def use_cores() -> int | None:
+    """One CPU device per usable core, unless the number was chosen (``JAX_NUM_CPU_DEVICES``,
+    ``--xla_force_host_platform_device_count``, ``jax_num_cpu_devices``) or JAX has started;
+    the number set, or ``None``.
+
+    XLA:CPU runs a program like a chunk on about one core, so one device leaves
+    the others idle; each device runs the lane program over its own lanes
+    (``drivers.LaneMesh``), and a lane gives the same numbers on any number of
+    devices. Measured on 2 cores: CartPole's 80-lane sweep 1.84× and its
+    five-seed run 1.36× faster on two devices, compiling once
+    (``device_copies``). Not for MJX, whose programs must not run side by side
+    (``EnvSpec.side_by_side``): the commands call this only for other envs.
+    """
+    import jax
+    from jax._src import xla_bridge
+
+    chosen = os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in os.environ.get(
+        "XLA_FLAGS", "")
+    if chosen or jax.config.jax_num_cpu_devices >= 0 or xla_bridge.backends_are_initialized():
+        return None
+    jax.config.update("jax_num_cpu_devices", usable_cores())
+    return usable_cores()

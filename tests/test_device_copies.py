@@ -91,3 +91,20 @@ def test_an_mjx_run_takes_one_cpu_device():
             "print(LaneMesh.for_config(default_config('humanoid', 'trpo', seeds=tuple(range(8)))).num_devices, "
             "LaneMesh.for_config(default_config('cartpole', 'acgn2', seeds=tuple(range(8)))).num_devices)")
     assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="2")).split() == ["1", "2"]
+
+
+def test_the_commands_give_a_gymnax_env_a_cpu_device_per_core(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", "--env", "cartpole", "--seeds", "42", "100", "7",
+                           "9", "--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2",
+                           "--total-steps", "256", "--eval-episodes", "4", "--final-eval-episodes", "16", "--quiet",
+                           "--no-compile-cache", "--out", str(out)], capture_output=True, text=True, env=_env())
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "summary.json").read_text())["devices"] == min(len(os.sched_getaffinity(0)), 2)
+
+
+def test_use_cores_leaves_a_chosen_count_alone():
+    code = "import sottac_jax, jax; from sottac_jax import xla_cpu; print(xla_cpu.use_cores(), jax.device_count())"
+    assert _run(code, env=_env()).split() == [str(len(os.sched_getaffinity(0)))] * 2
+    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="1")).split() == ["None", "1"]
+    assert _run(code, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=3")).split() == ["None", "3"]

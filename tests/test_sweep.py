@@ -151,7 +151,7 @@ def _on_devices(out, devices: int, env: str, seeds, grid: dict, kw: dict) -> dic
 
 @pytest.mark.parametrize("devices, seeds, grid", [
     (2, (42, 100, 7), {"actor_lr": (3.0, 6.0)}),  # six lanes, three per device
-    (3, (42, 100, 7, 9, 11), {}),                 # five lanes padded to six, two per device
+    (3, (42, 100, 7, 9, 11, 13, 15), {}),         # seven lanes padded to nine, three per device
 ], ids=["2-devices", "3-devices-padded"])
 def test_lanes_over_devices_are_bit_for_bit_one_device(tmp_path, devices, seeds, grid):
     """The lanes laid over a CPU mesh give exactly the rows and finals of one device."""
