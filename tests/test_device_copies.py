@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 
-import pytest
 
 # Runs in a fresh process on two CPU devices: a lane program over both, compiled
 # through ``LoweredLanes.compile``; prints how many XLA compiles and cache hits
@@ -76,13 +75,12 @@ def test_with_the_cache_both_devices_share_one_entry(tmp_path):
     assert (again["compiles"], again["hits"], again["same"]) == (0, 2, True), again
 
 
-@pytest.mark.parametrize("lanes, side_by_side, devices", [(1, True, 1), (3, True, 1), (5, True, 2), (80, True, 2),
-                                                      (80, False, 1)])
-def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes(lanes, side_by_side, devices):
+def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes():
     """And one CPU device for an env whose programs must not run side by side (MJX's)."""
-    code = ("import sys, sottac_jax, jax; from sottac_jax.drivers import LaneMesh; "
-            "print(LaneMesh.for_lanes(int(sys.argv[1]), side_by_side=sys.argv[2] == 'True').num_devices)")
-    assert _run(code, str(lanes), str(side_by_side), env=_env(JAX_NUM_CPU_DEVICES="2")) == str(devices)
+    cases = [(1, True, 1), (3, True, 1), (5, True, 2), (80, True, 2), (80, False, 1)]
+    code = ("import json, sys, sottac_jax, jax; from sottac_jax.drivers import LaneMesh; "
+            "print(json.dumps([LaneMesh.for_lanes(n, side_by_side=s).num_devices for n, s, _ in json.loads(sys.argv[1])]))")
+    assert json.loads(_run(code, json.dumps(cases), env=_env(JAX_NUM_CPU_DEVICES="2"))) == [d for _, _, d in cases]
 
 
 def test_an_mjx_run_takes_one_cpu_device():
