@@ -65,7 +65,11 @@ def share_cpu_cache_entries():
 
     if getattr(cache_key.get, "_sottac_shared", False):
         return
-    original_get, original_hash = cache_key.get, cache_key._hash_serialized_compile_options
+    original_hash = getattr(cache_key, "_hash_serialized_compile_options", None)
+    if original_hash is None:  # another JAX: keep its keys, and each device compiles (or finds) its own
+        logger.info("this JAX's cache keys are not shared between CPU devices")
+        return
+    original_get = cache_key.get
 
     def get(module, devices, compile_options, backend, *args, **kwargs):
         _shared.cpu = backend.platform == "cpu"
