@@ -1,4 +1,4 @@
-"""The XLA:CPU setting that makes a seed's lane of a vmap independent of its width.
+"""XLA:CPU settings: a lane independent of the vmap's width; a CPU device per core (``use_cores``).
 
 XLA:CPU (jaxlib 0.10) hands large reductions to YNNPACK (``__ynn_fusion``),
 whose summation order depends on the whole array's size, batch dimension
@@ -53,14 +53,6 @@ def apply_flag() -> bool:
 IN_EFFECT = apply_flag()
 
 
-def usable_cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def use_cores() -> int | None:
     """One CPU device per usable core, unless the number was chosen (``JAX_NUM_CPU_DEVICES``,
     ``--xla_force_host_platform_device_count``, ``jax_num_cpu_devices``) or JAX has started;
@@ -77,9 +69,12 @@ def use_cores() -> int | None:
     import jax
     from jax._src import xla_bridge
 
-    chosen = os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in os.environ.get(
+    from sottac_jax.envs.host_vector import usable_cores
+
+    # JAX reads JAX_NUM_CPU_DEVICES into jax_num_cpu_devices; the XLA flag it leaves to XLA.
+    chosen = jax.config.jax_num_cpu_devices >= 0 or "xla_force_host_platform_device_count" in os.environ.get(
         "XLA_FLAGS", "")
-    if chosen or jax.config.jax_num_cpu_devices >= 0 or xla_bridge.backends_are_initialized():
+    if chosen or xla_bridge.backends_are_initialized():
         return None
     jax.config.update("jax_num_cpu_devices", usable_cores())
     return usable_cores()

@@ -70,7 +70,7 @@ def test_a_sweep_over_two_processes_is_bit_for_bit_one_process_and_resumes_on_on
 
     # The checkpoint holds the six real lanes, not a layout's padding: one process continues it.
     resumed = resume(laid, total_steps=2 * STEPS, progress=False)
-    assert resumed["processes"] == 1
+    assert resumed["devices"] == 1
     assert _rows(laid / "metrics.csv") == one_rows
     assert resumed["points"] == one["points"]
 

@@ -97,14 +97,18 @@ def env_seeds(key_data, count: int, *stream: int) -> list[int]:
 MIN_ENVS_PER_WORKER = 8
 
 
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def default_num_workers(num_envs: int) -> int:
     """``$SOTTAC_HOST_WORKERS`` if set; else one worker per usable core, with at least
     ``MIN_ENVS_PER_WORKER`` envs each (the parent pays a round trip per worker and
     step); 0 (step in this process) where that leaves fewer than two workers."""
     if os.environ.get(WORKERS_ENV_VAR):
         return int(os.environ[WORKERS_ENV_VAR])
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = min(cores, num_envs // MIN_ENVS_PER_WORKER)
+    workers = min(usable_cores(), num_envs // MIN_ENVS_PER_WORKER)
     return workers if workers >= 2 else 0
 
 
