@@ -75,6 +75,10 @@ class TrainConfig:
         "td0", "critic loss: td0 (semi-gradient TD(0), the paper's) or lambda_return (regress on the "
         "gae_lambda-returns of the critic before the update)"
     )
+    value_norm: bool = _field(
+        False, "with critic_target lambda_return: the critic learns the lambda-returns divided by their "
+        "running std, and its values are scaled back for the targets and advantages (Tianshou's rew_norm)"
+    )
     advantage_critic: str = _field(
         "updated", "the critic the actor's advantages and Q come from: updated (fitted to this batch first, "
         "the paper's two-timescale order) or previous (as it was when the batch was collected, then fitted: "
@@ -183,6 +187,11 @@ class TrainConfig:
             raise ValueError(f"gae_lambda must lie in [0, 1] (0: TD(0)), got {self.gae_lambda}")
         if self.critic_target not in CRITIC_TARGETS:
             raise ValueError(f"unknown critic_target {self.critic_target!r}; valid: {', '.join(CRITIC_TARGETS)}")
+        if self.value_norm and self.critic_target != "lambda_return":
+            raise ValueError(
+                f"value_norm normalises the critic's lambda-return targets; it needs critic_target "
+                f"lambda_return, got {self.critic_target!r}"
+            )
         if self.advantage_critic not in ADVANTAGE_CRITICS:
             raise ValueError(
                 f"unknown advantage_critic {self.advantage_critic!r}; valid: {', '.join(ADVANTAGE_CRITICS)}"

@@ -59,6 +59,18 @@ class ValueCritic:
         return self._net.apply(params, obs)
 
 
+@dataclasses.dataclass(frozen=True)
+class ScaledCritic:
+    """``σ · V_ω(s)``: a critic whose network learns targets divided by ``scale`` σ
+    (a traced scalar), seen in the targets' own units."""
+
+    critic: ValueCritic
+    scale: chex.Array
+
+    def apply(self, params: Params, obs: chex.Array) -> chex.Array:
+        return self.critic.apply(params, obs) * self.scale
+
+
 def td_targets(r_t: chex.Array, terminated_t: chex.Array, v_tp1: chex.Array, gamma: float) -> chex.Array:
     """``r_t + γ (1 − terminated_t) V(s_{t+1})``; all ``[N]``.
 

@@ -113,6 +113,7 @@ class LearnerSpec:
     critic_epochs: int
     critic_minibatches: int
     critic_target: str
+    value_norm: bool
     advantage_critic: str
     occupancy_weight: bool
     normalize_obs: bool
@@ -199,7 +200,8 @@ class LearnerState:
     """What one lane's learner carries between iterations (a pytree, stacked over lanes).
 
     ``actor_opt_state`` is PPO's Adam state, and empty (``()``) for the
-    methods that take one step per batch.
+    methods that take one step per batch. ``return_stats`` are the running
+    moments of the λ-returns (``[1]``) with ``value_norm``, else ``()``.
 
     ``mean_return`` / ``episode_length`` are the latest iteration's training
     episodes (carried over iterations in which none completed).
@@ -210,6 +212,7 @@ class LearnerState:
     critic_opt_state: Any
     actor_opt_state: Any
     obs_stats: RunningStats
+    return_stats: Any
     key: chex.PRNGKey
     eval_key: chex.PRNGKey
     iteration: chex.Array
@@ -280,6 +283,7 @@ def init(spec: LearnerSpec, hp: HParams, key: chex.PRNGKey) -> LearnerState:
         critic_opt_state=_critic_optimizer(hp).init(critic_params),
         actor_opt_state=actor_opt_state,
         obs_stats=init_stats(spec.obs_dim),
+        return_stats=init_stats(1) if spec.value_norm else (),
         key=k_run,
         eval_key=k_eval,
         iteration=jnp.zeros((), jnp.int32),
@@ -313,13 +317,32 @@ def eval_actions(spec: LearnerSpec, hp: HParams, state, obs: chex.Array, noise: 
     return jnp.where(greedy.reshape((-1,) + (1,) * (modes.ndim - 1)), modes, sampled)
 
 
-def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key):
+def value_scale(spec: LearnerSpec, state: LearnerState) -> chex.Array | None:
+    """σ, the running std of the λ-returns, that the critic's network is
+    scaled by (``value_norm``); ``None`` without it."""
+    return jnp.sqrt(state.return_stats.var[0] + 1e-8) if spec.value_norm else None
+
+
+def _values(spec: LearnerSpec, scale: chex.Array | None):
+    """The critic in the returns' units: the network, or σ times it."""
+    return spec.critic if scale is None else critics.ScaledCritic(spec.critic, scale)
+
+
+def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Transition, key,
+                  scale: chex.Array | None = None):
     """``critic_epochs`` Adam passes over a batch of ``[T, N, ...]`` arrays.
 
     The loss is semi-gradient TD(0), its targets recomputed at every step
     (``critic_target = "td0"``, the paper's), or the regression on the
     λ-returns of the critic before this update, held fixed
     (``"lambda_return"``, as published PPO/TRPO code trains its value).
+    With ``scale`` σ (``value_norm``), the value is σ times the network, whose
+    targets are ``G^λ / σ`` (Tianshou's ``rew_norm``): the λ-returns are
+    computed from σ·V and the network regresses on them divided by σ, so its
+    outputs stay near unit scale whatever the rewards' size.
+
+    Returns the new params and Adam state, the last pass's mean loss (in the
+    network's units), and the λ-returns ``[T, N]`` (``None`` for TD(0)).
 
     Each pass shuffles the rollout's ``T`` time steps and splits them into
     ``critic_minibatches`` minibatches, each holding every env's transitions
@@ -328,12 +351,13 @@ def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Trans
     the critic's own gradients at this size.
     """
     critic, opt = spec.critic, _critic_optimizer(hp)
+    returns = None
     if spec.critic_target == "lambda_return":
-        v_tp1 = critic.apply(params, traj.next_obs)
-        targets = critics.lambda_returns(traj.reward, traj.terminated, traj.truncated, v_tp1, hp.gamma,
+        v_tp1 = _values(spec, scale).apply(params, traj.next_obs)
+        returns = critics.lambda_returns(traj.reward, traj.terminated, traj.truncated, v_tp1, hp.gamma,
                                          hp.gae_lambda)
         loss_grad = jax.value_and_grad(lambda p, o, g: critics.regression_loss(critic, p, o, g))
-        data = (traj.obs, targets)
+        data = (traj.obs, returns if scale is None else returns / scale)
     else:
         loss_grad = jax.value_and_grad(
             lambda p, o, r, d, o2: critics.critic_loss(critic, p, o, r, d, o2, hp.gamma)
@@ -361,7 +385,7 @@ def critic_update(spec: LearnerSpec, hp: HParams, params, opt_state, traj: Trans
     (params, opt_state), losses = jax.lax.scan(
         epoch, (params, opt_state), jax.random.split(key, spec.critic_epochs)
     )
-    return params, opt_state, losses[-1]
+    return params, opt_state, losses[-1], returns
 
 
 def _all_finite(tree) -> chex.Array:
@@ -388,16 +412,18 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         next_obs=normalize_obs(spec, state, traj.next_obs),
         reward=traj.reward * hp.reward_scale,
     )
-    critic_params, critic_opt_state, critic_loss = critic_update(
-        spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic
+    scale = value_scale(spec, state)
+    critic_params, critic_opt_state, critic_loss, returns = critic_update(
+        spec, hp, state.critic_params, state.critic_opt_state, traj, k_critic, scale
     )
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
     value_params = critic_params if spec.advantage_critic == "updated" else state.critic_params
+    values = _values(spec, scale)
     if spec.gae:
-        est = critics.gae_estimates(spec.critic, value_params, traj.obs, traj.reward, traj.terminated,
+        est = critics.gae_estimates(values, value_params, traj.obs, traj.reward, traj.terminated,
                                     traj.truncated, traj.next_obs, hp.gamma, hp.gae_lambda)
     else:
-        est = critics.estimates(spec.critic, value_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
+        est = critics.estimates(values, value_params, flat.obs, flat.reward, flat.terminated, flat.next_obs,
                                 hp.gamma)
     if spec.occupancy_weight:
         occupancy = jnp.power(hp.gamma, flat.time_index.astype(jnp.float32))
@@ -424,6 +450,8 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         )
     entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(state.policy_params, flat.obs))
     obs_stats = update_stats(state.obs_stats, raw_obs) if spec.normalize_obs else state.obs_stats
+    # As the observations' statistics: this batch's returns are merged after they were used.
+    return_stats = update_stats(state.return_stats, returns.reshape(-1, 1)) if spec.value_norm else ()
 
     completed = ep.count > 0
     mean_return = jnp.where(completed, ep.return_sum / jnp.maximum(ep.count, 1), state.mean_return)
@@ -435,6 +463,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         critic_opt_state=critic_opt_state,
         actor_opt_state=actor_opt_state,
         obs_stats=obs_stats,
+        return_stats=return_stats,
         key=key,
         iteration=state.iteration + 1,
         env_steps=env_steps,

@@ -332,6 +332,7 @@ def _assert_kl_hessian_is_fisher(policy, params, obs, actions, probs):
     (dict(policy="deep"), "unknown policy 'deep'"),
     (dict(critic_target="mc"), "unknown critic_target 'mc'; valid: td0, lambda_return"),
     (dict(advantage_critic="next"), "unknown advantage_critic 'next'; valid: updated, previous"),
+    (dict(value_norm=True), "value_norm .* needs critic_target lambda_return, got 'td0'"),
 ])
 def test_bad_configurations_say_what_is_wrong(overrides, message):
     with pytest.raises(ValueError, match=message):
@@ -366,20 +367,18 @@ def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
     assert np.all(np.asarray(ev.stochastic_return)[:2] > threshold), ev
 
 
-def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_update(x64):
-    """One epoch of one minibatch: the loss it reports is ``½ mean (V − G^λ)²`` at the critic
-    before the step, ``G^λ`` from the loop's GAE + V, and its Adam step is that loss's."""
-    import optax
-
+def _lambda_return_problem(**overrides):
+    """A 6-step, 2-env rollout with one termination and one truncation, and a
+    λ-return critic's spec and hyperparameters (γ = λ = 0.9)."""
     from sottac_jax import learner
     from sottac_jax.episodes import Transition
 
     config = default_config("cartpole", "trpo", critic_target="lambda_return", critic_epochs=1,
-                            critic_minibatches=1, critic_hidden=(8,), gae_lambda=0.9, gamma=0.9, critic_lr=0.01)
+                            critic_minibatches=1, critic_hidden=(8,), gae_lambda=0.9, gamma=0.9, critic_lr=0.01,
+                            **overrides)
     env = dataclasses.make_dataclass("E", ["obs_dim", "action_space"])(2, envs.ActionSpace(discrete=True,
                                                                                            num_actions=2))
-    spec = learner.LearnerSpec.from_config(config, env)
-    hp = learner.HParams.from_config(config)
+    spec = learner.LearnerSpec.from_config(config.validate(), env)
     rng = np.random.default_rng(0)
     T, n = 6, 2
     term, trunc = np.zeros((T, n), bool), np.zeros((T, n), bool)
@@ -388,21 +387,75 @@ def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_
     obs = rng.normal(size=(T, n, 2))
     next_obs = np.concatenate([obs[1:], rng.normal(size=(1, n, 2))])
     next_obs[term | trunc] = rng.normal(size=(int((term | trunc).sum()), 2))
-    traj = Transition(obs=jnp.asarray(obs), action=jnp.zeros((T, n), jnp.int32), reward=jnp.asarray(rng.normal(size=(T, n))),
-                      terminated=jnp.asarray(term), truncated=jnp.asarray(trunc), next_obs=jnp.asarray(next_obs),
+    traj = Transition(obs=jnp.asarray(obs), action=jnp.asarray(rng.integers(0, 2, size=(T, n)), jnp.int32),
+                      reward=jnp.asarray(3.0 * rng.normal(size=(T, n))), terminated=jnp.asarray(term),
+                      truncated=jnp.asarray(trunc), next_obs=jnp.asarray(next_obs),
                       time_index=jnp.zeros((T, n), jnp.int32))
+    return spec, learner.HParams.from_config(config), traj
+
+
+@pytest.mark.parametrize("scale", [None, 3.0])
+def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_update(scale, x64):
+    """One epoch of one minibatch: the loss it reports is ``½ mean (V − G^λ)²`` at the critic
+    before the step, ``G^λ`` from the loop's GAE + V, and its Adam step is that loss's.
+    With ``value_norm``'s σ = ``scale``, the value is σ·V, so ``G^λ`` comes from σ·V and the
+    network regresses on ``G^λ / σ``."""
+    import optax
+
+    from sottac_jax import learner
+
+    spec, hp, traj = _lambda_return_problem()
+    obs, next_obs = np.asarray(traj.obs), np.asarray(traj.next_obs)
+    term, trunc = np.asarray(traj.terminated), np.asarray(traj.truncated)
     params = jax.tree.map(lambda x: x.astype(jnp.float64), spec.critic.init(jax.random.PRNGKey(0)))
     opt = optax.adam(0.01)
-    new, _, reported = learner.critic_update(spec, hp._replace(gamma=jnp.float64(0.9), gae_lambda=jnp.float64(0.9),
-                                                        critic_lr=jnp.float64(0.01)),
-                                      params, opt.init(params), traj, jax.random.PRNGKey(1))
-    v = np.asarray(spec.critic.apply(params, jnp.asarray(obs)))
-    v_next = np.asarray(spec.critic.apply(params, jnp.asarray(next_obs)))
+    new, _, reported, returns = learner.critic_update(
+        spec, hp._replace(gamma=jnp.float64(0.9), gae_lambda=jnp.float64(0.9), critic_lr=jnp.float64(0.01)),
+        params, opt.init(params), traj, jax.random.PRNGKey(1), None if scale is None else jnp.float64(scale))
+    sigma = 1.0 if scale is None else scale
+    v = sigma * np.asarray(spec.critic.apply(params, jnp.asarray(obs)))
+    v_next = sigma * np.asarray(spec.critic.apply(params, jnp.asarray(next_obs)))
     targets = _gae_loop(np.asarray(traj.reward), term, trunc, v, v_next, 0.9, 0.9) + v
-    loss = lambda p: 0.5 * jnp.mean((spec.critic.apply(p, jnp.asarray(obs)) - targets) ** 2)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(returns), targets, rtol=1e-10)
+    loss = lambda p: 0.5 * jnp.mean((spec.critic.apply(p, jnp.asarray(obs)) - targets / sigma) ** 2)  # noqa: E731
     np.testing.assert_allclose(float(reported), float(loss(params)), rtol=1e-10)
     grads = ravel(jax.grad(loss)(params))
     updates, _ = opt.update(jax.grad(loss)(params), opt.init(params), params)
     expected = ravel(optax.apply_updates(params, updates))
     clear = np.abs(grads) > 1e-6  # Adam's first step is ±lr where |g| ≫ ε: compare those
     np.testing.assert_allclose(ravel(new)[clear], expected[clear], rtol=1e-8)
+
+
+def test_value_norm_merges_this_batchs_returns_and_makes_the_update_invariant_to_the_rewards_scale():
+    """``update`` with ``value_norm``: σ is the std of the returns merged so far and
+    this batch's λ-returns are merged after the step. Rewards (and the returns seen)
+    ×10 then give the same critic (its targets ``G^λ/σ`` are unchanged) and the same
+    policy (``G^λ − σ·V`` is ×10, and TRPO standardises it); with the advantages
+    taken from the unscaled network they would not be."""
+    from sottac_jax import learner
+    from sottac_jax.episodes import EpisodeStats
+
+    spec, hp, traj = _lambda_return_problem(value_norm=True, reward_scale=1.0)
+    ep = EpisodeStats(return_sum=jnp.float32(0), length_sum=jnp.float32(0), count=jnp.int32(0))
+    seen = np.array([[5.0], [-1.0], [11.0], [2.0]])  # earlier returns: σ² is (about) their variance
+
+    def one_update(c):
+        state = learner.init(spec, hp, jax.random.PRNGKey(0))
+        state = state.replace(return_stats=learner.update_stats(state.return_stats, jnp.asarray(c * seen, jnp.float32)))
+        new_state, _ = learner.update(spec, hp, state, traj._replace(reward=c * traj.reward), ep)
+        return state, new_state
+
+    state, new_state = one_update(1.0)
+    sigma = learner.value_scale(spec, state)
+    assert float(sigma) == pytest.approx(np.std(seen), rel=1e-4)
+    *_, returns = learner.critic_update(spec, hp, state.critic_params, state.critic_opt_state, traj,
+                                        jax.random.split(state.key)[1], sigma)
+    merged = learner.update_stats(state.return_stats, returns.reshape(-1, 1))
+    np.testing.assert_allclose(np.asarray(new_state.return_stats.var), np.asarray(merged.var), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new_state.return_stats.mean), np.asarray(merged.mean), rtol=1e-6)
+
+    _, scaled = one_update(10.0)
+    for a, b in [(new_state.critic_params, scaled.critic_params), (new_state.policy_params, scaled.policy_params)]:
+        np.testing.assert_allclose(ravel(b), ravel(a), rtol=2e-4, atol=1e-6)
+    moved = ravel(new_state.policy_params) - ravel(state.policy_params)
+    assert np.linalg.norm(moved) > 1e-3  # the actor took a step
