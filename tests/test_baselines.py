@@ -354,6 +354,7 @@ def test_linear_policy_on_continuous_actions_is_refused():
 
 @pytest.mark.parametrize("method, overrides, steps, threshold", [
     ("trpo", {}, 49_152, 150.0),
+    ("trpo", dict(critic_target="lambda_return", value_norm=True), 49_152, 150.0),
     ("ppo", dict(policy="mlp"), 49_152, 150.0),
 ])
 def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
