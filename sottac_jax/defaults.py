@@ -90,6 +90,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # five seeds at 1 M (docs/results/baselines.md). α is then unused.
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.95,
                                 normalize_advantages=True),
+    # TRPO's critic regresses on the λ-returns, as published TRPO's does: 689.4 ± 14.6 against
+    # TD(0)'s 619.1 ± 15.5 over the five seeds at 1 M, every seed above every TD(0) seed
+    # (Mann–Whitney one-sided p 0.004; docs/results/baselines.md).
+    ("humanoid", "trpo"): dict(critic_target="lambda_return"),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
     ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
     ("humanoid", "vanilla"): dict(actor_lr=0.01),
