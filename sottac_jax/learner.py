@@ -23,7 +23,9 @@ iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
    paper §3.3).
 
 Observations are normalised (when ``normalize_obs``) with the statistics of
-earlier batches only; this batch is merged into them after the step.
+earlier batches only; this batch is merged into them after the step. The
+λ-returns' std that ``value_norm`` divides the critic's targets by is kept
+the same way.
 """
 
 from __future__ import annotations
