@@ -88,12 +88,14 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # standardised advantages, λ −100 (two-seed probe of −1, −10, −100: 449, 459, 462 at
     # 311 k, against 358 for the fixed step α 10, λ −300): 556.9 ± 14.6 over the paper's
     # five seeds at 1 M (docs/results/baselines.md). α is then unused.
+    # The critic of ACGN2, TRPO and PPO regresses on the λ-returns, as published TRPO's and PPO's
+    # do. Over the five seeds at 1 M, against TD(0): ACGN2 682.7 ± 18.4 (556.9 ± 14.6), TRPO
+    # 689.4 ± 14.6 (619.1 ± 15.5), PPO 660.2 ± 41.4 (546.5 ± 33.0); for each, every seed above
+    # every TD(0) seed (Mann–Whitney one-sided p 0.004; docs/results/baselines.md).
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.95,
-                                normalize_advantages=True),
-    # TRPO's critic regresses on the λ-returns, as published TRPO's does: 689.4 ± 14.6 against
-    # TD(0)'s 619.1 ± 15.5 over the five seeds at 1 M, every seed above every TD(0) seed
-    # (Mann–Whitney one-sided p 0.004; docs/results/baselines.md).
+                                normalize_advantages=True, critic_target="lambda_return"),
     ("humanoid", "trpo"): dict(critic_target="lambda_return"),
+    ("humanoid", "ppo"): dict(critic_target="lambda_return"),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
     ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
     ("humanoid", "vanilla"): dict(actor_lr=0.01),
