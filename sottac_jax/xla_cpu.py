@@ -76,5 +76,6 @@ def use_cores() -> int | None:
         "XLA_FLAGS", "")
     if chosen or xla_bridge.backends_are_initialized():
         return None
-    jax.config.update("jax_num_cpu_devices", usable_cores())
-    return usable_cores()
+    count = usable_cores()
+    jax.config.update("jax_num_cpu_devices", count)
+    return count
