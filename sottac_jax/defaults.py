@@ -94,7 +94,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # every TD(0) seed (Mann–Whitney one-sided p 0.004; docs/results/baselines.md).
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.95,
                                 normalize_advantages=True, critic_target="lambda_return"),
-    ("humanoid", "trpo"): dict(critic_target="lambda_return"),
+    # TRPO's GAE λ 0.9 (advantages and critic targets): 734.6 ± 78.7 over the five seeds at 1 M,
+    # against 689.4 ± 14.6 at 0.95 (inconclusive, Mann–Whitney one-sided p 0.16; chosen on the
+    # same seeds the other TRPO variants were measured on; docs/results/baselines.md).
+    ("humanoid", "trpo"): dict(critic_target="lambda_return", gae_lambda=0.9),
     ("humanoid", "ppo"): dict(critic_target="lambda_return"),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
     ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
