@@ -92,11 +92,12 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # do. Over the five seeds at 1 M, against TD(0): ACGN2 682.7 ± 18.4 (556.9 ± 14.6), TRPO
     # 689.4 ± 14.6 (619.1 ± 15.5), PPO 660.2 ± 41.4 (546.5 ± 33.0); for each, every seed above
     # every TD(0) seed (Mann–Whitney one-sided p 0.004; docs/results/baselines.md).
-    ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.95,
+    # GAE λ 0.9 (advantages and critic targets) for ACGN2 and TRPO, over the five seeds at 1 M:
+    # ACGN2 708.0 ± 26.4 against 682.7 ± 18.4 at 0.95, TRPO 734.6 ± 78.7 against 689.4 ± 14.6
+    # (each inconclusive, Mann–Whitney one-sided p 0.11 and 0.16; chosen on the same seeds the
+    # other variants were measured on; docs/results/baselines.md).
+    ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.9,
                                 normalize_advantages=True, critic_target="lambda_return"),
-    # TRPO's GAE λ 0.9 (advantages and critic targets): 734.6 ± 78.7 over the five seeds at 1 M,
-    # against 689.4 ± 14.6 at 0.95 (inconclusive, Mann–Whitney one-sided p 0.16; chosen on the
-    # same seeds the other TRPO variants were measured on; docs/results/baselines.md).
     ("humanoid", "trpo"): dict(critic_target="lambda_return", gae_lambda=0.9),
     ("humanoid", "ppo"): dict(critic_target="lambda_return"),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
