@@ -84,7 +84,7 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # α g/|λ| (norm 19) halved the policy's entropy and the return with it
     # (131 at 311 k). At λ = −300 the fallback is small and the solve is
     # Newton-like once |H2| ≫ 300. ACGN1 likewise needs |λ| = 300.
-    # ACGN2 now takes the trust-region step (KL bound 0.01, line search) with GAE 0.95 and
+    # ACGN2 now takes the trust-region step (KL bound 0.01, line search) with GAE (0.95, then 0.9 below) and
     # standardised advantages, λ −100 (two-seed probe of −1, −10, −100: 449, 459, 462 at
     # 311 k, against 358 for the fixed step α 10, λ −300): 556.9 ± 14.6 over the paper's
     # five seeds at 1 M (docs/results/baselines.md). α is then unused.
