@@ -95,7 +95,9 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # GAE λ 0.9 (advantages and critic targets) for ACGN2 and TRPO, over the five seeds at 1 M:
     # ACGN2 708.0 ± 26.4 against 682.7 ± 18.4 at 0.95, TRPO 734.6 ± 78.7 against 689.4 ± 14.6
     # (each inconclusive, Mann–Whitney one-sided p 0.11 and 0.16; chosen on the same seeds the
-    # other variants were measured on; docs/results/baselines.md).
+    # other variants were measured on; docs/results/baselines.md). On five fresh seeds TRPO's 0.9
+    # gave 696.5 ± 23.8 against 716.5 ± 93.3; over ten seeds 715.6 against 702.9, inconclusive
+    # (Mann–Whitney two-sided p 0.39), so 0.9 stays for its higher ten-seed mean.
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.9,
                                 normalize_advantages=True, critic_target="lambda_return"),
     ("humanoid", "trpo"): dict(critic_target="lambda_return", gae_lambda=0.9),
