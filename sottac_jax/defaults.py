@@ -97,7 +97,8 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     # (each inconclusive, Mann–Whitney one-sided p 0.11 and 0.16; chosen on the same seeds the
     # other variants were measured on; docs/results/baselines.md). On five fresh seeds TRPO's 0.9
     # gave 696.5 ± 23.8 against 716.5 ± 93.3; over ten seeds 715.6 against 702.9, inconclusive
-    # (Mann–Whitney two-sided p 0.39), so 0.9 stays for its higher ten-seed mean.
+    # (Mann–Whitney two-sided p 0.39); ACGN2's 0.9 gave 713.3 ± 35.7 against 704.9 ± 18.5, over
+    # ten seeds 710.7 against 693.8, inconclusive (p 0.27). 0.9 stays for its higher ten-seed means.
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.9,
                                 normalize_advantages=True, critic_target="lambda_return"),
     ("humanoid", "trpo"): dict(critic_target="lambda_return", gae_lambda=0.9),
