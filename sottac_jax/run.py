@@ -57,7 +57,7 @@ TIMING_COLUMNS = ("chunk", "env_steps", "chunk_s", "eval_s", "wall_s")
 HP_PREFIX = "hp_"
 # summary.json keys that differ between runs of the same config on the same machine.
 VOLATILE_SUMMARY_KEYS = ("compile_s", "wall_s", "train_s", "env_steps_per_s", "train_env_steps_per_s",
-                         "started", "resumes")
+                         "started", "resumes", "commits")
 LOOP_VERSION = 1
 
 
@@ -292,6 +292,10 @@ class _Run:
     options: RunOptions
     log: _Log
     started: str
+    # Taken once, before anything is compiled: the code this process runs is the checkout as it
+    # was then, whatever the checkout becomes while it runs. ``commits`` is every process's, in order.
+    provenance: dict
+    commits: list
     checkpointer: Any = None
     metrics: run_folder.MetricsStream | None = None
     tensorboard: Any = None
@@ -344,7 +348,8 @@ class _Run:
             "last_checkpoint": self.last_step,
             "started": self.started,
             "resumes": self.log.resumes,
-            "provenance": _provenance(self.mesh),
+            "commits": self.commits,
+            "provenance": self.provenance,
         })
 
     def save(self, state):
@@ -546,8 +551,10 @@ def prepare(
     points = grid_points(config, grid)
     groups = groups_of(points)
     mesh = LaneMesh.for_config(config, max(len(g.points) for g in groups) * len(config.seeds), devices)
+    here = _provenance(mesh)
     run = _Run(config=config, grid=grid, points=points, groups=groups, out_dir=out_dir, mesh=mesh,
-               options=options, log=_Log(), started=_now(), progress_fn=progress_fn)
+               options=options, log=_Log(), started=_now(), provenance=here, commits=[here["git_commit"]],
+               progress_fn=progress_fn)
     restored = None
     if resume:
         saved, saved_grid = load_run(out_dir)
@@ -556,6 +563,7 @@ def prepare(
         if summary.get("status") == "nonfinite":
             raise ResumeError(f"the run in {out_dir} stopped non-finite; it cannot be continued")
         run.started = summary.get("started", run.started)
+        run.commits = summary.get("commits", [summary.get("provenance", {}).get("git_commit")]) + run.commits
         checkpointer = Checkpointer(out_dir, options.keep_checkpoints)
         if checkpointer.steps():
             try:
@@ -697,7 +705,8 @@ def _finish(run: _Run) -> dict:
         "started": run.started,
         "resumes": log.resumes,
         "last_checkpoint": run.last_step,
-        "provenance": _provenance(mesh),
+        "commits": run.commits,
+        "provenance": run.provenance,
     }
     final, failures = log.final(), log.failures()
     if not run.swept:

@@ -70,7 +70,8 @@ def _summary(run: Path) -> dict:
 
 def _comparable(summary: dict) -> dict:
     out = {k: v for k, v in summary.items() if k not in VOLATILE_SUMMARY_KEYS + ("last_checkpoint",)}
-    # The commit is the finishing process's: it moves when the checkout changes under a running test.
+    # The commit is the finishing process's, taken when it started: it moves when the checkout
+    # changes between the processes of a test.
     out["provenance"] = {k: v for k, v in out["provenance"].items() if k != "git_commit"}
     return out
 
@@ -157,6 +158,7 @@ def _stop_and_resume(long_args, run: Path, reference: Path, chunks: int):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"checkpoint step {steps[-1]}" in proc.stderr and "skipping it" in proc.stderr
     assert _summary(run)["status"] == "complete" and len(_summary(run)["resumes"]) == 3
+    assert len(_summary(run)["commits"]) == 4  # the killed process's too: written when it started
     _assert_same_run(run, reference)
 
 
@@ -290,8 +292,15 @@ def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_pat
     ckpt.close()
 
 
-def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path):
-    """In process: the progress callback sends the signal, as a Ctrl-C between chunks would."""
+def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path, monkeypatch):
+    """In process: the progress callback sends the signal, as a Ctrl-C between chunks would.
+
+    The checkout "moves" at every look (a new commit per call of ``git_commit``): each process must
+    record the commit it started with, once, and the summary every process's, in order.
+    """
+    import itertools
+
+    from sottac_jax import provenance
     from sottac_jax.defaults import default_config
     from sottac_jax.interrupts import RunInterrupted
     from sottac_jax.run import RunOptions, resume, run_sweep
@@ -301,6 +310,8 @@ def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path):
     grid = {"actor_lr": (3.0, 6.0), "critic_hidden": ((8,), (16,))}  # traced x static: two programs
     ref, run = tmp_path / "ref", tmp_path / "run"
     run_sweep(config, grid, ref, progress=False)
+    looks = itertools.count()
+    monkeypatch.setattr(provenance, "git_commit", lambda: f"commit-{next(looks)}")
     calls = {"n": 0}
 
     def stop_at(chunk):
@@ -314,12 +325,15 @@ def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path):
     with pytest.raises(RunInterrupted) as exc:  # inside the first program
         run_sweep(config, grid, run, progress=False, progress_fn=stop_at(5), options=options)
     assert exc.value.exit_code == 130 and exc.value.step == 5
+    assert _summary(run)["commits"] == ["commit-0"] and _summary(run)["provenance"]["git_commit"] == "commit-0"
     calls["n"] = 0
     with pytest.raises(RunInterrupted) as exc:  # inside the second
         resume(run, progress=False, progress_fn=stop_at(10), options=options)
     assert exc.value.step == 12 + 3
     summary = resume(run, progress=False, options=options)
     assert summary["status"] == "complete" and len(summary["resumes"]) == 2
+    assert summary["commits"] == ["commit-0", "commit-1", "commit-2"] == _summary(run)["commits"]
+    assert summary["provenance"]["git_commit"] == "commit-2"
     for name in ("metrics.csv", "sweep.csv", "config.json"):
         assert (run / name).read_bytes() == (ref / name).read_bytes(), name
     assert _comparable(_summary(run)) == _comparable(_summary(ref))
