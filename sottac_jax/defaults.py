@@ -102,7 +102,10 @@ DEFAULTS: dict[tuple[str, str], dict] = {
     ("humanoid", "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True, gae_lambda=0.9,
                                 normalize_advantages=True, critic_target="lambda_return"),
     ("humanoid", "trpo"): dict(critic_target="lambda_return", gae_lambda=0.9),
-    ("humanoid", "ppo"): dict(critic_target="lambda_return"),
+    # PPO's critic 256-256 (its actor stays 64-64): 687.8 ± 49.0 against 660.2 ± 41.4 over the five
+    # seeds (inconclusive, Mann–Whitney two-sided p 0.55), then 736.8 ± 22.4 against 652.7 ± 28.8 on
+    # five fresh seeds (p 0.008); over the ten, 712.3 against 656.5 (p 0.014; docs/results/baselines.md).
+    ("humanoid", "ppo"): dict(critic_target="lambda_return", critic_hidden=(256, 256)),
     ("humanoid", "acgn1"): dict(actor_lr=3.0, damping=-300.0, actor_schedule="linear"),
     ("humanoid", "npg"): dict(actor_lr=1.0, damping=0.1),
     ("humanoid", "vanilla"): dict(actor_lr=0.01),
