@@ -5,6 +5,8 @@ manager, never globally: the trainer tests run in JAX's float32 default.
 ``variant`` plays the part of ``chex.variants(with_jit=True, without_jit=True)``
 for pytest: a test that takes it runs once under ``jax.jit`` and once eagerly.
 Compiled programs are cached on disk for the session (``JAX_COMPILATION_CACHE_DIR``).
+The test process runs on one CPU device, chosen here before any test runs (the
+processes the tests start choose their own).
 """
 
 from __future__ import annotations
@@ -31,6 +33,13 @@ import pytest
 
 
 X64_AT_START = bool(jax.config.jax_enable_x64)
+
+# The commands give CartPole a CPU device per core (``xla_cpu.use_cores``) when JAX has not started
+# and no count was chosen. A test that calls a command's ``main`` in this process before anything
+# had started JAX would then set the device count of every test after it (a resume expecting one
+# device got two). Chosen here, the count is the same in any test order and the commands keep it.
+if jax.config.jax_num_cpu_devices < 0 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    jax.config.update("jax_num_cpu_devices", 1)
 
 
 @pytest.fixture

@@ -337,3 +337,96 @@ def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path, 
     for name in ("metrics.csv", "sweep.csv", "config.json"):
         assert (run / name).read_bytes() == (ref / name).read_bytes(), name
     assert _comparable(_summary(run)) == _comparable(_summary(ref))
+
+
+# Observation normalisation on: its running statistics are part of the state a checkpoint must hold.
+NORMALIZED = dict(seeds=(1, 2), num_envs=4, rollout_steps=32, iterations_per_chunk=2, eval_episodes=2, eval_every=2,
+                  final_eval_episodes=16, total_steps=12 * 256, normalize_obs=True, actor_schedule="constant")
+NORMALIZED_CHUNK_STEPS = 2 * 128  # iterations per chunk x batch
+
+
+class _Died(BaseException):
+    """A process gone between chunks without a checkpoint (as after SIGKILL), raised from the progress callback."""
+
+
+@pytest.fixture(scope="module")
+def normalized_reference(tmp_path_factory) -> Path:
+    from sottac_jax.defaults import default_config
+    from sottac_jax.run import run_experiment
+
+    out = tmp_path_factory.mktemp("normalized") / "run"
+    run_experiment(default_config("cartpole", "acgn2", **NORMALIZED), out, progress=False)
+    return out
+
+
+def _progress(stop_at: int | None = None, check=None, die: bool = False):
+    """A progress callback: ``check(steps)`` at every chunk; at the ``stop_at``-th call SIGINT (a
+    checkpoint, then ``RunInterrupted``) or, with ``die``, ``_Died`` (no checkpoint)."""
+    calls = {"n": 0}
+
+    def progress_fn(steps, _):
+        calls["n"] += 1
+        if check is not None:
+            check(steps)
+        if calls["n"] == stop_at:
+            if die:
+                raise _Died
+            os.kill(os.getpid(), signal.SIGINT)
+    return progress_fn
+
+
+def test_a_run_with_normalized_observations_resumes_bit_for_bit(normalized_reference, tmp_path):
+    from sottac_jax.defaults import default_config
+    from sottac_jax.interrupts import RunInterrupted
+    from sottac_jax.run import RunOptions, resume, run_experiment
+
+    config, run = default_config("cartpole", "acgn2", **NORMALIZED), tmp_path / "run"
+    assert config.normalize_obs
+    options = RunOptions(checkpoint_every=0)
+    with pytest.raises(RunInterrupted) as exc:
+        run_experiment(config, run, progress=False, progress_fn=_progress(5), options=options)
+    assert exc.value.step == 5
+    assert resume(run, progress=False, options=options)["status"] == "complete"
+    _assert_same_run(run, normalized_reference)
+
+
+def test_the_streamed_metrics_hold_every_row_once_through_interrupts_and_resumes(normalized_reference, tmp_path):
+    """SIGINT, resume, SIGINT, resume, a death without a checkpoint, resume: at every chunk of every
+    process ``metrics.csv`` is the uninterrupted run's first rows, each once (read while it runs,
+    before the run's last rewrite of the file)."""
+    from sottac_jax.defaults import default_config
+    from sottac_jax.interrupts import RunInterrupted
+    from sottac_jax.run import RunOptions, resume, run_experiment
+
+    ref = (normalized_reference / "metrics.csv").read_text().splitlines(keepends=True)
+    rows_per_chunk = len(NORMALIZED["seeds"]) * NORMALIZED["iterations_per_chunk"]
+    run = tmp_path / "run"
+    looked = []
+
+    def holds_the_first_rows(chunks: int):
+        lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
+        assert lines == ref[:1 + chunks * rows_per_chunk], f"after chunk {chunks}: {len(lines) - 1} rows"
+        looked.append(chunks)
+
+    def check(steps):
+        holds_the_first_rows(steps // NORMALIZED_CHUNK_STEPS)
+
+    options = RunOptions(checkpoint_every=0)
+    config = default_config("cartpole", "acgn2", **NORMALIZED)
+    with pytest.raises(RunInterrupted) as exc:
+        run_experiment(config, run, progress=False, progress_fn=_progress(3, check), options=options)
+    assert exc.value.step == 3
+    holds_the_first_rows(3)
+    with pytest.raises(RunInterrupted) as exc:
+        resume(run, progress=False, progress_fn=_progress(3, check), options=options)
+    assert exc.value.step == 6
+    holds_the_first_rows(6)
+    with pytest.raises(_Died):  # two chunks past the checkpoint at 6, streamed, then gone
+        resume(run, progress=False, progress_fn=_progress(2, check, die=True), options=options)
+    holds_the_first_rows(8)
+    assert _summary(run)["last_checkpoint"] == 6
+    summary = resume(run, progress=False, progress_fn=_progress(check=check), options=options)
+    assert summary["status"] == "complete"
+    # The last resume started from chunk 6: its first look saw chunk 7's rows once, not the dead process's too.
+    assert looked == [1, 2, 3, 3, 4, 5, 6, 6, 7, 8, 8, 7, 8, 9, 10, 11, 12]
+    _assert_same_run(run, normalized_reference)

@@ -295,10 +295,12 @@ def _reference_update(config, env, state, traj, stats):
         dict(normalize_obs=True),
         dict(method="npg", damping=0.5, max_iters=30, cg_tol=1e-10),
         dict(gae_lambda=0.9),
+        dict(gae_lambda=0.5),  # λ ≠ γ: a recursion that takes one for the other shows
         dict(advantage_critic="previous"),
         dict(advantage_critic="previous", gae_lambda=0.9, method="npg", damping=0.5, max_iters=30, cg_tol=1e-10),
     ],
-    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg", "gae", "previous-critic", "previous-critic-gae-npg"],
+    ids=["vanilla", "no-occupancy-scaled", "normalized", "npg", "gae", "gae-lambda-not-gamma", "previous-critic",
+         "previous-critic-gae-npg"],
 )
 def test_update_matches_a_hand_written_reference(kw):
     kw = dict(kw)

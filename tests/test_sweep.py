@@ -50,6 +50,26 @@ def test_each_lane_of_a_sweep_is_bit_for_bit_the_train_run(tmp_path):
     assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 0
 
 
+def test_a_sweep_over_the_trust_region_and_gae_switches_is_each_points_train_run(tmp_path):
+    """``max_kl = 0`` has no trust region and ``gae_lambda = 0`` no GAE: switches the program is built
+    with, though the numbers are traced. Each point must run in a program of its own switches."""
+    config = default_config("cartpole", "acgn2", seeds=(42, 100), **TINY)
+    grid = {"max_kl": (0.0, 0.01), "gae_lambda": (0.0, 0.95)}
+    summary = run_sweep(config, grid, tmp_path / "sweep", progress=False)
+    assert summary["lanes"] == 8
+    rows = _rows(tmp_path / "sweep" / "metrics.csv")
+    for max_kl in grid["max_kl"]:
+        for lam in grid["gae_lambda"]:
+            run = tmp_path / f"run-{max_kl}-{lam}"
+            run_experiment(config.replace(max_kl=max_kl, gae_lambda=lam), run, progress=False)
+            mine = [{k: v for k, v in r.items() if not k.startswith("hp_")} for r in rows
+                    if float(r["hp_max_kl"]) == max_kl and float(r["hp_gae_lambda"]) == lam]
+            assert mine == _rows(run / "metrics.csv"), (max_kl, lam)
+            final = json.loads((run / "summary.json").read_text())
+            entry = next(e for e in summary["points"] if e["max_kl"] == max_kl and e["gae_lambda"] == lam)
+            assert entry["final_return_mean"] == final["mean_final_return"], (max_kl, lam)
+
+
 @pytest.mark.slow
 def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path):
     """The same on MJX Reacher, the scan collector with the physics in the program."""
