@@ -18,7 +18,7 @@ from experiments import train as train_cli
 # width-one vmap's rounding to show.
 FLAGS = ["--quiet", "--num-envs", "16", "--rollout-steps", "64", "--critic-hidden", "32", "32",
          "--critic-minibatches", "1", "--iterations-per-chunk", "2", "--total-steps", str(3 * 2 * 16 * 64),
-         "--eval-episodes", "2", "--eval-every", "1", "--final-eval-episodes", "4"]
+         "--eval-episodes", "2", "--eval-every", "1", "--final-eval-episodes", "16"]
 
 
 def _rows(path, seed):
