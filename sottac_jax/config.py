@@ -1,8 +1,25 @@
 """The frozen, typed training configuration and its validation.
 
 Every field carries its help text (``metadata["help"]``), from which the
-command line is generated. Derived quantities (batch size, number of
-iterations, the actor config) are properties, never written back.
+command line is generated, and its group (``metadata["group"]``), the one
+mark from which the rest is derived (as rejax marks ``pytree_node`` on the
+field itself):
+
+- ``"traced"``: a number a lane traces (``learner.HParams`` is these
+  fields), so that points differing only in them are lanes of one program;
+- ``"static"``: a choice of the learner's program (``learner.LearnerSpec``
+  is these fields, for the env's shapes);
+- ``"run"``: what the driver and the host loop read — the environment, the
+  seeds, the budget, the chunking and the evaluation — not the learner.
+
+A traced field may also name a ``switch``: a static property saying whether
+its value is zero (``gae_lambda > 0`` is ``gae``, ``max_kl > 0`` is
+``trust_region``), which selects the program although the number is traced.
+``TrainConfig.static_key()`` is what a program is keyed by: every field that
+is not traced, and the switches.
+
+Derived quantities (batch size, number of iterations, the actor config) are
+properties, never written back.
 """
 
 from __future__ import annotations
@@ -11,7 +28,7 @@ import dataclasses
 import math
 from typing import Any
 
-from sottac_jax.methods import METHODS, ActorConfig
+from sottac_jax.methods import METHODS, RULES, ActorConfig
 from sottac_jax.policies import validate_policy, validate_std
 
 SCHEDULES = ("constant", "linear")
@@ -20,89 +37,126 @@ ADVANTAGE_CRITICS = ("updated", "previous")
 PAPER_SEEDS = (42, 100, 2026, 777, 1234)
 
 
-def _field(default: Any, help: str, **kw):
-    return dataclasses.field(default=default, metadata={"help": help, **kw})
+GROUPS = ("traced", "static", "run")
+
+
+def _field(default: Any, help: str, *, group: str, switch: str | None = None):
+    if group not in GROUPS:
+        raise ValueError(f"unknown field group {group!r}; valid: {', '.join(GROUPS)}")
+    if switch is not None and group != "traced":
+        raise ValueError(f"a switch ({switch!r}) marks a traced field whose zero is static; this one is {group}")
+    extra = {} if switch is None else {"switch": switch}
+    return dataclasses.field(default=default, metadata={"help": help, "group": group, **extra})
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """A training run: environment, method, and every hyperparameter."""
 
-    env: str = _field("cartpole", "environment name (see sottac_jax.envs)")
-    method: str = _field("acgn2", f"actor-step rule: {', '.join(METHODS)}")
-    seeds: tuple[int, ...] = _field(PAPER_SEEDS, "run seeds, vmapped together")
-    total_steps: int = _field(300_000, "environment steps per seed")
-    num_envs: int = _field(16, "parallel environments per seed")
-    rollout_steps: int = _field(128, "steps per environment per iteration (batch = num_envs x rollout_steps)")
-    gamma: float = _field(0.99, "discount factor")
+    env: str = _field("cartpole", "environment name (see sottac_jax.envs)", group="run")
+    method: str = _field("acgn2", f"actor-step rule: {', '.join(METHODS)}", group="static")
+    seeds: tuple[int, ...] = _field(PAPER_SEEDS, "run seeds, vmapped together", group="run")
+    total_steps: int = _field(300_000, "environment steps per seed", group="run")
+    num_envs: int = _field(16, "parallel environments per seed", group="static")
+    rollout_steps: int = _field(
+        128, "steps per environment per iteration (batch = num_envs x rollout_steps)", group="static"
+    )
+    gamma: float = _field(0.99, "discount factor", group="traced")
     occupancy_weight: bool = _field(
-        True, "weight samples by gamma^t, the discounted occupancy of the paper's E_rho (t = step in episode)"
+        True, "weight samples by gamma^t, the discounted occupancy of the paper's E_rho (t = step in episode)",
+        group="static",
     )
-    actor_lr: float = _field(10.0, "actor step size alpha (initial value of its schedule)")
-    actor_schedule: str = _field("constant", f"actor step-size schedule: {', '.join(SCHEDULES)} (linear decays to 0)")
-    damping: float = _field(-1.0, "lambda of H + lambda*I (< 0 for acgn1/acgn2); delta of F + delta*I (> 0) for npg")
-    solver: str = _field("cg", "solver for the damped system: cg or inner (the paper's inner iteration)")
-    max_iters: int = _field(10, "CG iteration cap, or the number of inner iterations")
-    cg_tol: float = _field(1e-6, "CG relative residual tolerance")
-    inner_step_size: float = _field(0.1, "eta of the paper's inner iteration")
+    actor_lr: float = _field(10.0, "actor step size alpha (initial value of its schedule)", group="traced")
+    actor_schedule: str = _field(
+        "constant", f"actor step-size schedule: {', '.join(SCHEDULES)} (linear decays to 0)", group="static"
+    )
+    damping: float = _field(
+        -1.0, "lambda of H + lambda*I (< 0 for acgn1/acgn2); delta of F + delta*I (> 0) for npg", group="traced"
+    )
+    solver: str = _field(
+        "cg", "solver for the damped system: cg or inner (the paper's inner iteration)", group="static"
+    )
+    max_iters: int = _field(10, "CG iteration cap, or the number of inner iterations", group="static")
+    cg_tol: float = _field(1e-6, "CG relative residual tolerance", group="traced")
+    inner_step_size: float = _field(0.1, "eta of the paper's inner iteration", group="traced")
     curvature_filter: str = _field(
-        "solver", "negative-definiteness check: solver (CG's p'Ap <= 0 test) or lanczos (plus a Lanczos estimate)"
+        "solver", "negative-definiteness check: solver (CG's p'Ap <= 0 test) or lanczos (plus a Lanczos estimate)",
+        group="static",
     )
-    lanczos_iters: int = _field(8, "Lanczos steps when curvature_filter = lanczos")
-    q_baseline: str = _field("batch_min", "ACGN2 Q weights: none, or batch_min (shift so the batch minimum is 0)")
-    gae_lambda: float = _field(0.0, "GAE lambda of the actor's advantages and Q weights (0: TD(0), the paper's)")
+    lanczos_iters: int = _field(8, "Lanczos steps when curvature_filter = lanczos", group="static")
+    q_baseline: str = _field(
+        "batch_min", "ACGN2 Q weights: none, or batch_min (shift so the batch minimum is 0)", group="static"
+    )
+    gae_lambda: float = _field(
+        0.0, "GAE lambda of the actor's advantages and Q weights (0: TD(0), the paper's)", group="traced", switch="gae"
+    )
     normalize_advantages: bool = _field(
-        False, "standardise the actor's advantages over the batch (over each minibatch for ppo)"
+        False, "standardise the actor's advantages over the batch (over each minibatch for ppo)",
+        group="static",
     )
     max_kl: float = _field(
-        0.0, "trust-region step: scale the direction so that 1/2 d'Fd = max_kl (0: the fixed step actor_lr)"
+        0.0, "trust-region step: scale the direction so that 1/2 d'Fd = max_kl (0: the fixed step actor_lr)",
+        group="traced", switch="trust_region",
     )
     line_search: bool = _field(
-        False, "with max_kl: backtrack (x0.8) until the surrogate improves and the KL is <= 1.5 max_kl"
+        False, "with max_kl: backtrack (x0.8) until the surrogate improves and the KL is <= 1.5 max_kl",
+        group="static",
     )
-    max_backtracks: int = _field(10, "line search: candidate steps tried (full step, then x0.8 each)")
-    clip_eps: float = _field(0.2, "ppo: clip range epsilon of the probability ratio")
-    entropy_coef: float = _field(0.0, "ppo: weight of the entropy bonus")
-    actor_epochs: int = _field(10, "ppo: passes over each batch")
-    actor_minibatches: int = _field(32, "ppo: minibatches per pass (must divide the batch)")
-    max_grad_norm: float = _field(0.5, "ppo: clip the actor gradient's global norm to this")
-    critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)")
-    critic_epochs: int = _field(10, "critic passes over each batch (TD(0) or lambda-return regression), before the actor step")
+    max_backtracks: int = _field(10, "line search: candidate steps tried (full step, then x0.8 each)", group="static")
+    clip_eps: float = _field(0.2, "ppo: clip range epsilon of the probability ratio", group="traced")
+    entropy_coef: float = _field(0.0, "ppo: weight of the entropy bonus", group="traced")
+    actor_epochs: int = _field(10, "ppo: passes over each batch", group="static")
+    actor_minibatches: int = _field(32, "ppo: minibatches per pass (must divide the batch)", group="static")
+    max_grad_norm: float = _field(0.5, "ppo: clip the actor gradient's global norm to this", group="static")
+    critic_lr: float = _field(3e-3, "critic Adam step size (the fast timescale)", group="traced")
+    critic_epochs: int = _field(
+        10, "critic passes over each batch (TD(0) or lambda-return regression), before the actor step", group="static"
+    )
     critic_minibatches: int = _field(
-        1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env"
+        1, "minibatches per critic pass, each a random set of rollout_steps / critic_minibatches time steps of every env",
+        group="static",
     )
     critic_target: str = _field(
         "td0", "critic loss: td0 (semi-gradient TD(0), the paper's) or lambda_return (regress on the "
-        "gae_lambda-returns of the critic before the update)"
+        "gae_lambda-returns of the critic before the update)",
+        group="static",
     )
     value_norm: bool = _field(
         False, "with critic_target lambda_return: the critic learns the lambda-returns divided by their "
-        "running std, and its values are scaled back for the targets and advantages (Tianshou's rew_norm)"
+        "running std, and its values are scaled back for the targets and advantages (Tianshou's rew_norm)",
+        group="static",
     )
     advantage_critic: str = _field(
         "updated", "the critic the actor's advantages and Q come from: updated (fitted to this batch first, "
         "the paper's two-timescale order) or previous (as it was when the batch was collected, then fitted: "
-        "published TRPO/PPO)"
+        "published TRPO/PPO)",
+        group="static",
     )
-    critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic")
+    critic_hidden: tuple[int, ...] = _field((64, 64), "critic MLP widths; empty for a linear critic", group="static")
     policy: str = _field(
         "auto", "policy: auto (linear softmax for discrete actions, Gaussian MLP for continuous: the paper's), "
-        "linear (discrete only) or mlp (softmax MLP for discrete actions)"
+        "linear (discrete only) or mlp (softmax MLP for discrete actions)",
+        group="static",
     )
-    policy_hidden: tuple[int, ...] = _field((64, 64), "MLP policy widths (Gaussian, or softmax with --policy mlp)")
-    std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation")
-    std_max: float = _field(1.0, "Gaussian policy: upper clip of the standard deviation")
-    init_std: float = _field(0.5, "Gaussian policy: initial standard deviation")
+    policy_hidden: tuple[int, ...] = _field(
+        (64, 64), "MLP policy widths (Gaussian, or softmax with --policy mlp)", group="static"
+    )
+    std_min: float = _field(0.05, "Gaussian policy: lower clip of the standard deviation", group="traced")
+    std_max: float = _field(1.0, "Gaussian policy: upper clip of the standard deviation", group="traced")
+    init_std: float = _field(0.5, "Gaussian policy: initial standard deviation", group="traced")
     state_std: bool = _field(
         True, "Gaussian policy: std from a head of the MLP (the paper's), or (--no-state-std) one free "
-        "parameter per action dimension (TRPO's and PPO's published code)"
+        "parameter per action dimension (TRPO's and PPO's published code)",
+        group="static",
     )
-    normalize_obs: bool = _field(False, "running observation normalisation (kept in the train state)")
-    reward_scale: float = _field(1.0, "multiplies rewards before learning (returns are reported unscaled)")
-    iterations_per_chunk: int = _field(8, "iterations per jitted chunk (one lax.scan)")
-    eval_every: int = _field(1, "evaluate after every this many chunks")
-    eval_episodes: int = _field(16, "fresh episodes per periodic evaluation (stochastic and greedy)")
-    final_eval_episodes: int = _field(32, "fresh stochastic and greedy episodes for the final evaluation")
+    normalize_obs: bool = _field(False, "running observation normalisation (kept in the train state)", group="static")
+    reward_scale: float = _field(
+        1.0, "multiplies rewards before learning (returns are reported unscaled)", group="traced"
+    )
+    iterations_per_chunk: int = _field(8, "iterations per jitted chunk (one lax.scan)", group="run")
+    eval_every: int = _field(1, "evaluate after every this many chunks", group="run")
+    eval_episodes: int = _field(16, "fresh episodes per periodic evaluation (stochastic and greedy)", group="run")
+    final_eval_episodes: int = _field(32, "fresh stochastic and greedy episodes for the final evaluation", group="run")
 
     @property
     def batch_size(self) -> int:
@@ -131,8 +185,28 @@ class TrainConfig:
 
     @property
     def actor(self) -> ActorConfig:
-        """The actor step's config: ``ActorConfig``'s fields, taken from this config by name."""
-        return ActorConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ActorConfig)})
+        """The actor step's config, its fields taken from this config by name."""
+        return ActorConfig.from_fields(self)
+
+    @classmethod
+    def fields_in(cls, group: str) -> tuple[str, ...]:
+        """The names of the fields marked ``group`` (one of ``GROUPS``), in declaration order."""
+        if group not in GROUPS:
+            raise ValueError(f"unknown field group {group!r}; valid: {', '.join(GROUPS)}")
+        return tuple(f.name for f in dataclasses.fields(cls) if f.metadata["group"] == group)
+
+    @classmethod
+    def switches(cls) -> tuple[str, ...]:
+        """The static properties that say whether a traced field is zero (``gae``, ``trust_region``)."""
+        return tuple(f.metadata["switch"] for f in dataclasses.fields(cls) if "switch" in f.metadata)
+
+    def static_key(self) -> tuple:
+        """What a program is keyed by: ``(name, value)`` of every field not traced, then of the switches.
+
+        Points with equal keys differ only in traced numbers, and run as lanes of one program.
+        """
+        names = tuple(f.name for f in dataclasses.fields(self) if f.metadata["group"] != "traced")
+        return tuple((n, getattr(self, n)) for n in names + self.switches())
 
     def replace(self, **changes) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
@@ -196,18 +270,7 @@ class TrainConfig:
             raise ValueError(
                 f"unknown advantage_critic {self.advantage_critic!r}; valid: {', '.join(ADVANTAGE_CRITICS)}"
             )
-        if self.method == "ppo":
-            if self.batch_size % self.actor_minibatches:
-                raise ValueError(
-                    f"actor_minibatches ({self.actor_minibatches}) must divide the batch "
-                    f"(num_envs x rollout_steps = {self.batch_size})"
-                )
-            for name in ("clip_eps", "max_grad_norm"):
-                value = getattr(self, name)
-                if not (math.isfinite(value) and value > 0):
-                    raise ValueError(f"{name} must be a positive finite number, got {value}")
-            if not (math.isfinite(self.entropy_coef) and self.entropy_coef >= 0):
-                raise ValueError(f"entropy_coef must be >= 0, got {self.entropy_coef}")
+        RULES[self.method].validate(self)
         for name in ("actor_lr", "critic_lr", "reward_scale"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

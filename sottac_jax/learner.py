@@ -1,6 +1,7 @@
 """The learner: critic then actor on a batch, as pure module-level functions.
 
-A learner is described by two things:
+A learner is described by two things, both derived from the groups marked
+on ``TrainConfig``'s fields (``sottac_jax.config``):
 
 - ``LearnerSpec``: the static choices (shapes, method, solver, filter,
   network widths, batch layout, iteration counts); frozen and hashable, it
@@ -16,8 +17,9 @@ iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
 
 1. critic first, on the fast timescale: ``critic_epochs`` Adam passes of
    semi-gradient TD(0) over the batch (or of regression on λ-returns);
-2. one actor step (``sottac_jax.methods.actor_step``; PPO's epochs,
-   ``sottac_jax.ppo.ppo_step``) with the updated critic's ``Â`` and ``Q̂``
+2. one call of the method's actor-step rule (``sottac_jax.methods.RULES``:
+   the curvature methods' ``actor_step``, PPO's epochs) with the updated
+   critic's ``Â`` and ``Q̂`` 
    (TD(0), or GAE with ``gae_lambda > 0``), so that the critic is
    quasi-static during it (the two-timescale argument that drops ``H12``,
    paper §3.3).
@@ -30,7 +32,9 @@ the same way.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import typing
 from typing import Any, NamedTuple
 
 import chex
@@ -40,7 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sottac_jax import critics, methods, ppo
+from sottac_jax import critics, methods
+from sottac_jax.config import TrainConfig
 from sottac_jax.envs.base import ActionSpace
 from sottac_jax.episodes import EpisodeStats, Transition
 from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP, validate_policy
@@ -48,8 +53,9 @@ from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP, validate
 Params = Any
 
 
-class HParams(NamedTuple):
-    """The traced hyperparameters of one lane (float32 scalars; ``[L]`` stacked).
+class HParams(collections.namedtuple("HParams", TrainConfig.fields_in("traced"))):
+    """The traced hyperparameters of one lane (float32 scalars; ``[L]`` stacked): the
+    ``TrainConfig`` fields marked ``traced``, in their order.
 
     ``actor_lr`` is the initial value of the actor's schedule; ``damping`` is
     λ (< 0, acgn1/acgn2) or δ (> 0, npg, trpo); ``max_kl`` is the
@@ -57,20 +63,7 @@ class HParams(NamedTuple):
     ``entropy_coef`` are PPO's.
     """
 
-    actor_lr: chex.Array
-    damping: chex.Array
-    critic_lr: chex.Array
-    gamma: chex.Array
-    reward_scale: chex.Array
-    init_std: chex.Array
-    std_min: chex.Array
-    std_max: chex.Array
-    cg_tol: chex.Array
-    inner_step_size: chex.Array
-    gae_lambda: chex.Array
-    max_kl: chex.Array
-    clip_eps: chex.Array
-    entropy_coef: chex.Array
+    __slots__ = ()
 
     @classmethod
     def from_config(cls, config) -> "HParams":
@@ -86,41 +79,8 @@ def stack_hparams(points: list[HParams]) -> HParams:
     return HParams(*(np.stack([np.float32(getattr(p, f)) for p in points]) for f in HParams._fields))
 
 
-@dataclasses.dataclass(frozen=True)
-class LearnerSpec:
-    """The static choices of a learner; ``from_config`` reads them off a ``TrainConfig``."""
-
-    obs_dim: int
-    action_space: ActionSpace
-    method: str
-    solver: str
-    max_iters: int
-    curvature_filter: str
-    lanczos_iters: int
-    q_baseline: str
-    gae: bool
-    trust_region: bool
-    line_search: bool
-    max_backtracks: int
-    normalize_advantages: bool
-    actor_epochs: int
-    actor_minibatches: int
-    max_grad_norm: float
-    critic_hidden: tuple[int, ...]
-    policy: str
-    policy_hidden: tuple[int, ...]
-    state_std: bool
-    num_envs: int
-    rollout_steps: int
-    critic_epochs: int
-    critic_minibatches: int
-    critic_target: str
-    value_norm: bool
-    advantage_critic: str
-    occupancy_weight: bool
-    normalize_obs: bool
-    actor_schedule: str
-    num_iterations: int
+class _Spec:
+    """``LearnerSpec``'s methods (its fields are derived from ``TrainConfig``'s, below)."""
 
     @classmethod
     def from_config(cls, config, env) -> "LearnerSpec":
@@ -160,9 +120,26 @@ class LearnerSpec:
         return critics.ValueCritic(obs_dim=self.obs_dim, hidden=self.critic_hidden)
 
     def actor(self, hp: HParams) -> methods.ActorConfig:
-        """``ActorConfig``'s fields by name: the traced ones (``TRACED``) from ``hp``, the rest static."""
-        fields = (f.name for f in dataclasses.fields(methods.ActorConfig))
-        return methods.ActorConfig(**{n: getattr(hp if n in TRACED else self, n) for n in fields})
+        """``ActorConfig``'s fields by name: the traced ones from ``hp``, the rest static."""
+        return methods.ActorConfig.from_fields(self, hp)
+
+    def rule(self, policy) -> methods.ActorRule:
+        """The method's actor-step rule (``methods.RULES``) for this spec and ``policy``."""
+        return methods.RULES[self.method].make(self, policy)
+
+
+def _spec_fields() -> list[tuple[str, Any]]:
+    hints = typing.get_type_hints(TrainConfig)
+    static = [(name, hints[name]) for name in TrainConfig.fields_in("static")]
+    derived = [(name, bool) for name in TrainConfig.switches()] + [("num_iterations", int)]
+    return [("obs_dim", int), ("action_space", ActionSpace)] + static + derived
+
+
+LearnerSpec = dataclasses.make_dataclass("LearnerSpec", _spec_fields(), bases=(_Spec,), frozen=True)
+LearnerSpec.__module__ = __name__
+LearnerSpec.__doc__ = """The static choices of a learner, frozen and hashable: the env's ``obs_dim`` and
+``action_space``, the ``TrainConfig`` fields marked ``static``, its switches (``gae``,
+``trust_region``) and ``num_iterations``; ``from_config`` reads them off a ``TrainConfig``."""
 
 
 class RunningStats(NamedTuple):
@@ -201,8 +178,8 @@ def normalize(stats: RunningStats, obs: chex.Array) -> chex.Array:
 class LearnerState:
     """What one lane's learner carries between iterations (a pytree, stacked over lanes).
 
-    ``actor_opt_state`` is PPO's Adam state, and empty (``()``) for the
-    methods that take one step per batch. ``return_stats`` are the running
+    ``actor_state`` is the actor-step rule's own (``rule.init``): PPO's Adam
+    state, and empty (``()``) for the methods that take one step per batch. ``return_stats`` are the running
     moments of the λ-returns (``[1]``) with ``value_norm``, else ``()``.
 
     ``mean_return`` / ``episode_length`` are the latest iteration's training
@@ -212,7 +189,7 @@ class LearnerState:
     policy_params: Params
     critic_params: Params
     critic_opt_state: Any
-    actor_opt_state: Any
+    actor_state: Any
     obs_stats: RunningStats
     return_stats: Any
     key: chex.PRNGKey
@@ -233,11 +210,12 @@ class PolicyView(NamedTuple):
 class IterationMetrics(NamedTuple):
     """Per-iteration metrics (scalars per lane; ``[K]`` from a chunk).
 
-    ``solver_iterations`` / ``solver_residual`` are CG's iterations and
+    The actor's diagnostics are ``methods.ActorInfo``'s fields, from ``grad_norm``
+    to ``kl``: ``solver_iterations`` / ``solver_residual`` are CG's iterations and
     residual norm, or the inner iteration's count and residual, whichever
-    solver ran (0 for vanilla; PPO's Adam steps). ``step_scale`` and ``kl``
-    are the actor step's (``ActorInfo``). ``finite`` is whether the
-    parameters are.
+    solver ran (0 for vanilla; PPO's Adam steps), ``step_scale`` and ``kl``
+    the step's. Those a rule does not report (PPO's ``solver_residual`` and
+    ``curvature``) are NaN. ``finite`` is whether the parameters are.
     """
 
     env_steps: chex.Array
@@ -277,13 +255,13 @@ def init(spec: LearnerSpec, hp: HParams, key: chex.PRNGKey) -> LearnerState:
     on how the batches are collected."""
     k_pi, k_v, _, k_run, k_eval = jax.random.split(key, 5)
     critic_params = spec.critic.init(k_v)
-    policy_params = spec.make_policy(hp).init(k_pi)
-    actor_opt_state = ppo.actor_optimizer(spec.max_grad_norm).init(policy_params) if spec.method == "ppo" else ()
+    policy = spec.make_policy(hp)
+    policy_params = policy.init(k_pi)
     return LearnerState(
         policy_params=policy_params,
         critic_params=critic_params,
         critic_opt_state=_critic_optimizer(hp).init(critic_params),
-        actor_opt_state=actor_opt_state,
+        actor_state=spec.rule(policy).init(policy_params),
         obs_stats=init_stats(spec.obs_dim),
         return_stats=init_stats(1) if spec.value_norm else (),
         key=k_run,
@@ -395,6 +373,16 @@ def _all_finite(tree) -> chex.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
+def actor_columns(info: NamedTuple) -> dict[str, chex.Array]:
+    """A rule's diagnostics as ``methods.ActorInfo``'s fields; NaN for those it does not have."""
+    have = info._asdict()
+    unknown = sorted(set(have) - set(methods.ActorInfo._fields))
+    if unknown:
+        raise ValueError(f"{type(info).__name__} reports {', '.join(unknown)}, which are not actor diagnostics; "
+                         f"valid: {', '.join(methods.ActorInfo._fields)}")
+    return {n: have[n] if n in have else jnp.full((), jnp.nan, jnp.float32) for n in methods.ActorInfo._fields}
+
+
 def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition,
            ep: EpisodeStats) -> tuple[LearnerState, IterationMetrics]:
     """Critic then actor on one batch ``traj [T, N, ...]`` of raw observations;
@@ -431,25 +419,17 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         occupancy = jnp.power(hp.gamma, flat.time_index.astype(jnp.float32))
     else:
         occupancy = jnp.ones_like(flat.reward)
-    advantages = est.advantages
-    if spec.normalize_advantages and spec.method != "ppo":  # ppo standardises each minibatch
-        advantages = ppo.standardize(advantages)
     batch = methods.ActorBatch(
-        obs=flat.obs, actions=flat.action, advantages=advantages, q_values=est.q_t, occupancy=occupancy
+        obs=flat.obs, actions=flat.action, advantages=est.advantages, q_values=est.q_t, occupancy=occupancy
     )
     actor_lr = actor_step_size(spec, hp, state.iteration)
-    actor_opt_state = state.actor_opt_state
-    if spec.method == "ppo":
+    rule = spec.rule(policy)
+    k_actor = None
+    if rule.uses_key:
         key, k_actor = jax.random.split(key)
-        policy_params, actor_opt_state, info = ppo.ppo_step(
-            policy, state.policy_params, actor_opt_state, batch, k_actor, actor_lr, hp.clip_eps, hp.entropy_coef,
-            epochs=spec.actor_epochs, minibatches=spec.actor_minibatches, max_grad_norm=spec.max_grad_norm,
-            normalize_advantages=spec.normalize_advantages,
-        )
-    else:
-        policy_params, info = methods.actor_step(
-            spec.actor(hp), policy.log_prob, state.policy_params, batch, actor_lr, kl=policy.kl
-        )
+    policy_params, actor_state, info = rule.step(
+        state.actor_state, state.policy_params, batch, k_actor, hp._replace(actor_lr=actor_lr)
+    )
     entropy = jnp.mean(jax.vmap(policy.entropy, in_axes=(None, 0))(state.policy_params, flat.obs))
     obs_stats = update_stats(state.obs_stats, raw_obs) if spec.normalize_obs else state.obs_stats
     # As the observations' statistics: this batch's returns are merged after they were used.
@@ -463,7 +443,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         policy_params=policy_params,
         critic_params=critic_params,
         critic_opt_state=critic_opt_state,
-        actor_opt_state=actor_opt_state,
+        actor_state=actor_state,
         obs_stats=obs_stats,
         return_stats=return_stats,
         key=key,
@@ -478,7 +458,7 @@ def update(spec: LearnerSpec, hp: HParams, state: LearnerState, traj: Transition
         episode_length=episode_length,
         episodes=ep.count,
         critic_loss=critic_loss,
-        **info._asdict(),  # the actor step's diagnostics, under their own names
+        **actor_columns(info),
         entropy=entropy,
         actor_lr=jnp.asarray(actor_lr, jnp.float32),
         finite=_all_finite((policy_params, critic_params)),

@@ -27,26 +27,30 @@ The step rule is orthogonal to the direction: the paper's fixed step
 ``θ + αΔ``, or (``max_kl > 0``) the trust-region step of
 ``sottac_jax.trust_region``, ``Δ`` scaled so that ``½ΔᵀFΔ = δ``, optionally
 with TRPO's backtracking line search. ``trpo`` is NPG's direction with both.
-``ppo`` takes no such step (``sottac_jax.ppo``); it is listed here so that
-every method is validated in one place.
+
+Every rule, these and ``ppo`` (``sottac_jax.ppo``), is an
+``actor_rule.ActorRule`` (``init`` / ``step``), and ``RULES`` is the registry
+the learner finds it in: adding a method is its module, one entry here and
+its defaults (``sottac_jax.defaults``). The five above are one rule,
+``curvature_rule``, over ``actor_step``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import chex
 import jax.numpy as jnp
 import optax
 
-from sottac_jax import curvature, solvers, trust_region
+from sottac_jax import curvature, ppo, solvers, trust_region
+from sottac_jax.actor_rule import ActorBatch, ActorRule, no_state, standardize
 
 Params = Any
 
 PAPER_METHODS = ("vanilla", "npg", "acgn1", "acgn2")
 DIRECTION_METHODS = PAPER_METHODS + ("trpo",)
-METHODS = DIRECTION_METHODS + ("ppo",)
 FISHER_METHODS = ("npg", "trpo")
 SOLVERS = ("cg", "inner")
 CURVATURE_FILTERS = ("solver", "lanczos")
@@ -81,6 +85,13 @@ class ActorConfig:
     line_search: bool = False
     max_backtracks: int = 10
 
+    @classmethod
+    def from_fields(cls, static, traced=None) -> "ActorConfig":
+        """The fields by name: from ``traced`` (a ``learner.HParams``) those it holds, the rest from
+        ``static`` (a ``TrainConfig`` or a ``learner.LearnerSpec``)."""
+        names = () if traced is None else traced._fields
+        return cls(**{f.name: getattr(traced if f.name in names else static, f.name) for f in dataclasses.fields(cls)})
+
     def validate(self) -> "ActorConfig":
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
         if self.method not in METHODS:
@@ -109,9 +120,6 @@ class ActorConfig:
             raise ValueError(f"trust_region={self.trust_region} disagrees with max_kl={self.max_kl}")
         if self.method == "trpo" and not self.trust_region:
             raise ValueError("trpo steps to the KL bound: give max_kl > 0 (the published value is 0.01)")
-        if self.method == "ppo" and (self.trust_region or self.line_search):
-            raise ValueError("ppo takes Adam steps on its clipped surrogate: max_kl and line_search apply to "
-                             f"{', '.join(DIRECTION_METHODS)}")
         if self.line_search and not self.trust_region:
             raise ValueError("line_search backtracks from the trust-region step: give max_kl > 0 with it")
         for name in ("max_iters", "lanczos_iters", "max_backtracks"):
@@ -125,22 +133,9 @@ class ActorConfig:
         return self
 
 
-class ActorBatch(NamedTuple):
-    """One actor step's samples, flattened over time and envs.
-
-    ``obs [N, obs_dim]``, ``actions [N, ...]``, ``advantages [N]`` (Â),
-    ``q_values [N]`` (Q̂), ``occupancy [N]`` (``γ^t`` or ones).
-    """
-
-    obs: chex.Array
-    actions: chex.Array
-    advantages: chex.Array
-    q_values: chex.Array
-    occupancy: chex.Array
-
-
 class ActorInfo(NamedTuple):
-    """Diagnostics of one actor step (scalars).
+    """Diagnostics of one curvature-method step (scalars); every rule's are among these fields,
+    which are the actor's columns of ``metrics.csv``.
 
     ``curvature`` is the Rayleigh quotient ``ΔᵀH̃Δ / ‖Δ‖²`` of the solver's
     solution (before the filter) for the undamped curvature (``ΔᵀFΔ/‖Δ‖²``
@@ -194,8 +189,9 @@ def actor_step(
     """
     if isinstance(config.damping, (int, float)):
         config.validate()
-    if config.method == "ppo":
-        raise ValueError("ppo's step is sottac_jax.ppo.ppo_step, not a curvature direction")
+    if config.method not in DIRECTION_METHODS:
+        raise ValueError(f"{config.method}'s step is not a curvature direction; actor_step takes "
+                         f"{', '.join(DIRECTION_METHODS)}")
     if config.line_search and kl is None:
         raise ValueError("the line search checks the exact KL of each candidate: pass kl=policy.kl")
     g = curvature.policy_gradient(
@@ -268,3 +264,39 @@ def actor_step(
         kl=jnp.asarray(step_kl, dtype),
     )
     return new_params, info
+
+
+def curvature_rule(spec, policy) -> ActorRule:
+    """The curvature methods' rule: ``actor_step`` with ``spec``'s static choices and the
+    lane's traced numbers, the advantages standardised first with ``normalize_advantages``;
+    it keeps no state and draws no randomness."""
+
+    def step(state, params: Params, batch: ActorBatch, key, hp):
+        del key
+        if spec.normalize_advantages:
+            batch = batch._replace(advantages=standardize(batch.advantages))
+        config = ActorConfig.from_fields(spec, hp)
+        new_params, info = actor_step(config, policy.log_prob, params, batch, hp.actor_lr, kl=policy.kl)
+        return new_params, state, info
+
+    return ActorRule(init=no_state, step=step, uses_key=False)
+
+
+def no_checks(config) -> None:
+    """A method with no checks beyond ``ActorConfig.validate``'s."""
+    del config
+
+
+class Method(NamedTuple):
+    """A registry entry: ``make(spec, policy) -> ActorRule``, and ``validate(config)``, the
+    method's own checks of a ``TrainConfig`` beyond ``ActorConfig.validate`` (``ValueError``)."""
+
+    make: Callable[[Any, Any], ActorRule]
+    validate: Callable[[Any], None] = no_checks
+
+
+RULES: dict[str, Method] = {
+    **{name: Method(curvature_rule) for name in DIRECTION_METHODS},
+    "ppo": Method(ppo.rule, ppo.validate),
+}
+METHODS = tuple(RULES)

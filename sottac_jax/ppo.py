@@ -11,11 +11,17 @@ norm, as in CleanRL's and brax's PPO. The critic is not part of this loss:
 it is the learner's own, trained before the actor step on the same batch
 (the two-timescale order every method here shares), so PPO's value loss is
 the critic's.
+
+``rule(spec, policy)`` is PPO's ``actor_rule.ActorRule``: its state is the
+Adam state of ``actor_optimizer``, and it has no solver residual and no
+curvature (``PPOInfo``), which the learner records as NaN.
 """
 
 from __future__ import annotations
 
 from typing import Any, NamedTuple
+
+import math
 
 import chex
 import jax
@@ -24,7 +30,7 @@ import optax
 
 from sottac_jax import trust_region
 from sottac_jax.curvature import batched_log_prob
-from sottac_jax.methods import ActorBatch, ActorInfo
+from sottac_jax.actor_rule import ActorBatch, ActorRule, standardize
 
 Params = Any
 
@@ -41,9 +47,19 @@ def clipped_surrogate(logp: chex.Array, logp_old: chex.Array, advantages: chex.A
     return jnp.mean(jnp.minimum(ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages))
 
 
-def standardize(x: chex.Array) -> chex.Array:
-    """``(x − mean) / (std + 1e-8)`` over ``x [N]``."""
-    return (x - jnp.mean(x)) / (jnp.std(x) + 1e-8)
+class PPOInfo(NamedTuple):
+    """Diagnostics of one PPO step (scalars): the mean over minibatches of the
+    gradient's norm (before clipping), the norm of the whole step, the Adam
+    steps taken (``solver_iterations``), the step size, and the exact mean
+    ``KL(π_old ‖ π_new)`` over the batch. ``rejected`` is False: PPO has no
+    fallback step, every step it computes is taken."""
+
+    grad_norm: chex.Array
+    step_norm: chex.Array
+    rejected: chex.Array
+    solver_iterations: chex.Array
+    step_scale: chex.Array
+    kl: chex.Array
 
 
 class _Minibatch(NamedTuple):
@@ -77,7 +93,7 @@ def ppo_step(
     minibatches: int,
     max_grad_norm: float,
     normalize_advantages: bool,
-) -> tuple[Params, Any, ActorInfo]:
+) -> tuple[Params, Any, PPOInfo]:
     """``epochs × minibatches`` Adam steps of size ``step_size`` on ``ppo_loss``.
 
     ``batch`` is ``[N, ...]`` with ``N`` divisible by ``minibatches``; each
@@ -110,14 +126,45 @@ def ppo_step(
 
     (new_params, opt_state), grad_norms = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, epochs))
     dtype = logp_old.dtype
-    info = ActorInfo(
+    info = PPOInfo(
         grad_norm=jnp.mean(grad_norms).astype(dtype),
         step_norm=optax.tree.norm(optax.tree.sub(new_params, params)).astype(dtype),
         rejected=jnp.zeros((), bool),
         solver_iterations=jnp.asarray(epochs * minibatches, jnp.int32),
-        solver_residual=jnp.zeros((), dtype),
-        curvature=jnp.zeros((), dtype),
         step_scale=jnp.asarray(step_size, dtype),
         kl=trust_region.mean_kl(policy.kl, params, new_params, batch.obs).astype(dtype),
     )
     return new_params, opt_state, info
+
+
+def rule(spec, policy) -> ActorRule:
+    """PPO's step for ``spec`` (``actor_epochs``, ``actor_minibatches``,
+    ``max_grad_norm``, ``normalize_advantages``) and ``policy``, its state
+    ``actor_optimizer``'s; ``clip_eps`` and ``entropy_coef`` are the lane's."""
+
+    def step(opt_state, params: Params, batch: ActorBatch, key: chex.PRNGKey, hp):
+        return ppo_step(
+            policy, params, opt_state, batch, key, hp.actor_lr, hp.clip_eps, hp.entropy_coef,
+            epochs=spec.actor_epochs, minibatches=spec.actor_minibatches, max_grad_norm=spec.max_grad_norm,
+            normalize_advantages=spec.normalize_advantages,
+        )
+
+    return ActorRule(init=actor_optimizer(spec.max_grad_norm).init, step=step, uses_key=True)
+
+
+def validate(config) -> None:
+    """PPO's checks of a ``TrainConfig``: ``ValueError`` saying what is wrong and what is allowed."""
+    if config.trust_region or config.line_search:
+        raise ValueError("ppo takes Adam steps on its clipped surrogate: max_kl and line_search apply to the "
+                         "curvature methods")
+    if config.batch_size % config.actor_minibatches:
+        raise ValueError(
+            f"actor_minibatches ({config.actor_minibatches}) must divide the batch "
+            f"(num_envs x rollout_steps = {config.batch_size})"
+        )
+    for name in ("clip_eps", "max_grad_norm"):
+        value = getattr(config, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive finite number, got {value}")
+    if not (math.isfinite(config.entropy_coef) and config.entropy_coef >= 0):
+        raise ValueError(f"entropy_coef must be >= 0, got {config.entropy_coef}")

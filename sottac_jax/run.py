@@ -115,9 +115,7 @@ def grid_points(config: TrainConfig, grid: dict[str, tuple]) -> list[Point]:
 
 
 def _static_key(config: TrainConfig) -> tuple:
-    # Whether there is a trust region, or GAE, is static even though its number is traced.
-    switches = (("trust_region", config.trust_region), ("gae", config.gae))
-    return tuple((k, v) for k, v in config.to_dict().items() if k not in TRACED) + switches
+    return config.static_key()
 
 
 def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float | None):

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from sottac_jax.config import TrainConfig
-from sottac_jax.learner import TRACED
 
-# What a grid may not sweep: they say what is compared, not how it is trained.
-NOT_SWEPT = ("env", "method", "seeds")
+# What a grid may not sweep: a sweep is on one environment over one set of seeds (a grid over
+# ``method`` is one program per method, like any static field's).
+NOT_SWEPT = ("env", "seeds")
 
 
 def sweepable() -> list[str]:
@@ -60,8 +60,10 @@ def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
 
 
 def traced_and_static(grid: dict) -> tuple[list[str], list[str]]:
-    """The grid's names that are lanes of one program, and those that need a program each."""
-    return [n for n in grid if n in TRACED], [n for n in grid if n not in TRACED]
+    """The grid's names that are lanes of one program (``TrainConfig`` fields marked ``traced``),
+    and those that need a program per value."""
+    traced = TrainConfig.fields_in("traced")
+    return [n for n in grid if n in traced], [n for n in grid if n not in traced]
 
 
 def sweep_summary(config, grid, points, seeds, rows, final, failures, threshold, common) -> dict:
