@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from conftest import ravel
-from sottac_jax import critics, envs, ppo, trust_region
+from sottac_jax import critics, envs, methods, ppo, trust_region
 from sottac_jax.defaults import default_config
 from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
 from sottac_jax.run import seed_lanes
@@ -368,13 +368,13 @@ def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
     assert np.all(np.asarray(ev.stochastic_return)[:2] > threshold), ev
 
 
-def _lambda_return_problem(**overrides):
+def _lambda_return_problem(method="trpo", **overrides):
     """A 6-step, 2-env rollout with one termination and one truncation, and a
     λ-return critic's spec and hyperparameters (γ = λ = 0.9)."""
     from sottac_jax import learner
     from sottac_jax.episodes import Transition
 
-    config = default_config("cartpole", "trpo", critic_target="lambda_return", critic_epochs=1,
+    config = default_config("cartpole", method, critic_target="lambda_return", critic_epochs=1,
                             critic_minibatches=1, critic_hidden=(8,), gae_lambda=0.9, gamma=0.9, critic_lr=0.01,
                             **overrides)
     env = dataclasses.make_dataclass("E", ["obs_dim", "action_space"])(2, envs.ActionSpace(discrete=True,
@@ -460,3 +460,26 @@ def test_value_norm_merges_this_batchs_returns_and_makes_the_update_invariant_to
         np.testing.assert_allclose(ravel(b), ravel(a), rtol=2e-4, atol=1e-6)
     moved = ravel(new_state.policy_params) - ravel(state.policy_params)
     assert np.linalg.norm(moved) > 1e-3  # the actor took a step
+
+
+@pytest.mark.parametrize("method", ["trpo", "ppo"])
+def test_a_rules_missing_diagnostics_are_nan_and_its_state_is_carried(method):
+    """PPO has no solver residual and no curvature: NaN, not 0; its Adam state is the rule's
+    state in the learner's, updated by the step; the curvature methods keep none."""
+    from sottac_jax import learner
+    from sottac_jax.episodes import EpisodeStats
+
+    spec, hp, traj = _lambda_return_problem(method, actor_minibatches=4)
+    ep = EpisodeStats(return_sum=jnp.float32(0), length_sum=jnp.float32(0), count=jnp.int32(0))
+    state = learner.init(spec, hp, jax.random.PRNGKey(0))
+    new_state, metrics = jax.jit(lambda s: learner.update(spec, hp, s, traj, ep))(state)
+    absent = {"solver_residual", "curvature"} if method == "ppo" else set()
+    for name in methods.ActorInfo._fields:
+        value = np.asarray(getattr(metrics, name))
+        assert np.isnan(value) if name in absent else np.isfinite(value), (name, value)
+    if method == "ppo":
+        assert int(metrics.solver_iterations) == spec.actor_epochs * 4
+        moments = lambda s: ravel(s.actor_state[1].mu)  # noqa: E731
+        assert np.all(moments(state) == 0) and np.any(moments(new_state) != 0)
+    else:
+        assert state.actor_state == () and new_state.actor_state == ()

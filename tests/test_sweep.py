@@ -78,6 +78,19 @@ def test_a_static_grid_runs_one_program_per_value(tmp_path):
         == _rows(tmp_path / "r" / "metrics.csv")
 
 
+def test_a_method_grid_runs_one_program_per_method_and_each_lane_is_its_train_run(tmp_path):
+    """``method`` is static: a program per method (PPO's with its Adam state), each lane its own run."""
+    config = default_config("cartpole", "acgn1", seeds=(42, 100), actor_lr=0.01, **TINY)
+    summary = run_sweep(config, {"method": ("acgn1", "ppo")}, tmp_path / "s", progress=False)
+    assert summary["static"] == ["method"] and summary["traced"] == [] and summary["lanes"] == 4
+    rows = _rows(tmp_path / "s" / "metrics.csv")
+    for method in ("acgn1", "ppo"):
+        run_experiment(config.replace(method=method), tmp_path / method, progress=False)
+        mine = [{k: v for k, v in r.items() if k != "hp_method"} for r in rows if r["hp_method"] == method]
+        assert mine == _rows(tmp_path / method / "metrics.csv")
+        assert all((r["curvature"] == "nan") == (method == "ppo") for r in mine)
+
+
 def test_a_diverging_point_is_marked_and_the_others_go_on(tmp_path):
     # TD(0): a GAE λ-return of rewards near float32's maximum overflows at any step size
     config = default_config("cartpole", "vanilla", seeds=(3, 4), reward_scale=1e38, gae_lambda=0.0, **TINY)
