@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from sottac_jax import compile_cache, envs
-    from sottac_jax.drivers import JaxDriver, config_lanes
+    from sottac_jax.drivers import JaxDriver
+    from sottac_jax.lanes import config_lanes
 
     try:
         config = default_config(args.env, args.method, seeds=tuple(args.seeds)).validate()

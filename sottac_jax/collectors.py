@@ -30,6 +30,7 @@ from sottac_jax.envs.base import auto_reset
 from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, HostVectorEnv, default_num_workers, env_seeds
 from sottac_jax.episodes import EpisodeCarry, EpisodeStats, EvalMetrics, Transition, count_eval_step, count_step, \
     eval_result
+from sottac_jax.lanes import LaneMesh, LaneProgram
 from sottac_jax.learner import HParams, LearnerSpec, PolicyView
 
 
@@ -164,6 +165,13 @@ def lane_identity(keys, hparams: HParams) -> np.ndarray:
     return np.concatenate([keys, hp], axis=1)
 
 
+class ActPrograms(NamedTuple):
+    """The host collector's lane programs: a rollout step's ``act`` and evaluation's, by episode count."""
+
+    act: LaneProgram
+    eval_act: dict[int, LaneProgram]
+
+
 class HostCollector:
     """Every lane's gymnasium envs (under several processes, this process's lanes'), stepped on the host.
 
@@ -176,7 +184,7 @@ class HostCollector:
     come from the learner's key as the scan collector splits it.
     """
 
-    def __init__(self, spec: LearnerSpec, env, mesh, num_workers: int | None = None):
+    def __init__(self, spec: LearnerSpec, env, mesh: LaneMesh, num_workers: int | None = None):
         """``mesh`` is the driver's ``LaneMesh``: its ``jit`` compiles ``act``, and under
         several processes this collector steps the envs of this process's lanes only
         (``mesh.to_local`` / ``from_local`` between them and the programs)."""
@@ -203,16 +211,26 @@ class HostCollector:
             noise = jnp.concatenate([noise, jnp.zeros_like(noise)])
             return learner.eval_actions(spec, hp, view, obs, noise, num_episodes)
 
-        self._act = mesh.jit(jax.vmap(act), (True, True, True, True))
-        self._eval_act = {}
-        self._eval_act_fn = eval_act
+        self._eval_act_lane = eval_act
+        # Traced on first call (evaluation's per episode count, as asked for); ``compile``
+        # fills ``_compiled`` with the programs compiled for one lane layout.
+        self._jitted = ActPrograms(act=mesh.jit(jax.vmap(act), (True, True, True, True)), eval_act={})
+        self._compiled: ActPrograms | None = None
 
-    def _eval_fn(self, num_episodes: int):
-        if num_episodes not in self._eval_act:
-            fn = jax.vmap(lambda hp, v, k, it, t, o: self._eval_act_fn(hp, v, k, it, t, o, num_episodes),
+    def _jitted_eval_act(self, num_episodes: int) -> LaneProgram:
+        if num_episodes not in self._jitted.eval_act:
+            fn = jax.vmap(lambda hp, v, k, it, t, o: self._eval_act_lane(hp, v, k, it, t, o, num_episodes),
                           in_axes=(0, 0, 0, 0, None, 0))
-            self._eval_act[num_episodes] = self.mesh.jit(fn, (True, True, True, True, False, True))
-        return self._eval_act[num_episodes]
+            self._jitted.eval_act[num_episodes] = self.mesh.jit(fn, (True, True, True, True, False, True))
+        return self._jitted.eval_act[num_episodes]
+
+    def _act_program(self) -> LaneProgram:
+        return self._jitted.act if self._compiled is None else self._compiled.act
+
+    def _eval_act_program(self, num_episodes: int) -> LaneProgram:
+        if self._compiled is not None and num_episodes in self._compiled.eval_act:
+            return self._compiled.eval_act[num_episodes]
+        return self._jitted_eval_act(num_episodes)
 
     def compile(self, hparams, view, step_keys, eval_episodes) -> None:
         """Compile ``act`` and evaluation's ``act`` for these lane shapes (``ShapeDtypeStruct`` s)."""
@@ -220,16 +238,45 @@ class HostCollector:
         lanes = step_keys.shape[0]
         key = sds((lanes,) + step_keys.shape[2:], step_keys.dtype)
         obs = sds((lanes, self.spec.num_envs, self.env.obs_dim), jnp.float32)
-        self._act = self._act.lower(hparams, view, obs, key).compile()
+        act = self._jitted.act.lower(hparams, view, obs, key).compile()
+        eval_act = {}
         for e in eval_episodes:
             obs_e = sds((lanes, 2 * e, self.env.obs_dim), jnp.float32)
             it, t = sds((lanes,), jnp.int32), sds((), jnp.int32)
-            self._eval_act[e] = self._eval_fn(e).lower(hparams, view, key, it, t, obs_e).compile()
+            eval_act[e] = self._jitted_eval_act(e).lower(hparams, view, key, it, t, obs_e).compile()
+        self._compiled = ActPrograms(act=act, eval_act=eval_act)
+
+    def batch_shapes(self, lanes: int) -> tuple[Transition, EpisodeStats]:
+        """What ``rollout`` returns for ``lanes`` lanes, as ``ShapeDtypeStruct`` s:
+        ``Transition [lanes, T, N, ...]`` and ``EpisodeStats [lanes]``."""
+        horizon, n, obs_dim = self.spec.rollout_steps, self.spec.num_envs, self.env.obs_dim
+        space = self.env.action_space
+        act_shape = () if space.discrete else (space.action_dim,)
+        sds = jax.ShapeDtypeStruct
+        traj = Transition(
+            obs=sds((lanes, horizon, n, obs_dim), np.float32),
+            action=sds((lanes, horizon, n) + act_shape, np.int32 if space.discrete else np.float32),
+            reward=sds((lanes, horizon, n), np.float32),
+            terminated=sds((lanes, horizon, n), np.bool_),
+            truncated=sds((lanes, horizon, n), np.bool_),
+            next_obs=sds((lanes, horizon, n, obs_dim), np.float32),
+            time_index=sds((lanes, horizon, n), np.int32),
+        )
+        ep = EpisodeStats(sds((lanes,), np.float32), sds((lanes,), np.float32), sds((lanes,), np.int32))
+        return traj, ep
+
+    def set_lanes(self, identity: np.ndarray):
+        """Take the lanes of ``identity`` (``lane_identity`` rows, ``[L, k]``): the lanes with equal
+        rows share one set of envs, and the env workers for one set per distinct row are
+        started (again only when that number changes). ``reset`` does this first; a driver
+        calls it before ``reset`` to start the workers while it compiles."""
+        self._unique, self._position = lane_groups(identity)
+        self._ensure_envs(len(self._unique))
 
     def reset(self, identity: np.ndarray, collector_keys: np.ndarray, iteration: int | None = None):
         """Seed and reset every lane's training envs from its raw key (``collector_keys [L, 2]``),
         and the iteration when a resumed run restarts them there."""
-        self._set_lanes(identity)
+        self.set_lanes(identity)
         n = self.spec.num_envs
         stream = (TRAIN_STREAM,) if iteration is None else (TRAIN_STREAM, iteration)
         seeds = [x for k in np.asarray(collector_keys)[self._unique] for x in env_seeds(k, n, *stream)]
@@ -248,37 +295,29 @@ class HostCollector:
         u, n, horizon, obs_dim = len(unique), self.spec.num_envs, self.spec.rollout_steps, self.env.obs_dim
         mesh = self.mesh
         step_keys = mesh.to_local(step_keys)
-        space = self.env.action_space
-        act_shape = () if space.discrete else (space.action_dim,)
+        act_shape = () if self.env.action_space.discrete else (self.env.action_space.action_dim,)
+        act = self._act_program()
         # Fresh buffers every rollout: the update may still read the last ones.
-        obs_buf = np.empty((u, horizon, n, obs_dim), np.float32)
-        next_buf = np.empty((u, horizon, n, obs_dim), np.float32)
-        act_buf = np.empty((u, horizon, n) + act_shape, np.int32 if space.discrete else np.float32)
-        rew_buf = np.empty((u, horizon, n), np.float32)
-        term_buf = np.empty((u, horizon, n), bool)
-        trunc_buf = np.empty((u, horizon, n), bool)
-        time_buf = np.empty((u, horizon, n), np.int32)
+        traj = Transition(*(np.empty(s.shape, s.dtype) for s in self.batch_shapes(u)[0]))
         ep = EpisodeStats(np.zeros((u,), np.float64), np.zeros((u,), np.float64), np.zeros((u,), np.int32))
         obs, episodes = self._obs, self._episodes
         for t in range(horizon):
-            obs_buf[:, t] = obs
-            time_buf[:, t] = episodes.episode_length
+            traj.obs[:, t] = obs
+            traj.time_index[:, t] = episodes.episode_length
             lane_obs = mesh.from_local(obs[position] if copies else obs)
-            actions = mesh.to_local(self._act(hparams, view, lane_obs, mesh.from_local(step_keys[:, t])))
+            actions = mesh.to_local(act(hparams, view, lane_obs, mesh.from_local(step_keys[:, t])))
             if copies:
                 actions = actions[unique]
-            act_buf[:, t] = actions
+            traj.action[:, t] = actions
             out = self._vec.step(actions.reshape((u * n,) + act_shape))
             reward = out.reward.reshape(u, n)
             terminated = out.terminated.reshape(u, n)
             truncated = out.truncated.reshape(u, n)
-            rew_buf[:, t], term_buf[:, t], trunc_buf[:, t] = reward, terminated, truncated
-            next_buf[:, t] = out.final_obs.reshape(u, n, obs_dim)
+            traj.reward[:, t], traj.terminated[:, t], traj.truncated[:, t] = reward, terminated, truncated
+            traj.next_obs[:, t] = out.final_obs.reshape(u, n, obs_dim)
             episodes, ep = count_step(episodes, ep, reward, terminated, truncated, np)
             obs = out.obs.reshape(u, n, obs_dim)
         self._obs, self._episodes = obs, episodes
-        traj = Transition(obs=obs_buf, action=act_buf, reward=rew_buf, terminated=term_buf, truncated=trunc_buf,
-                          next_obs=next_buf, time_index=time_buf)
         ep = EpisodeStats(ep.return_sum.astype(np.float32), ep.length_sum.astype(np.float32), ep.count)
         if copies:
             traj, ep = (jax.tree.map(lambda x: x[position], tree) for tree in (traj, ep))
@@ -313,7 +352,7 @@ class HostCollector:
             seeds += starts + starts
         self._ensure_envs(len(self._unique) if self._unique is not None else u)
         obs = self._vec.eval_reset(seeds).reshape(u, 2 * e, -1)
-        fn = self._eval_fn(e)
+        fn = self._eval_act_program(e)
         lane_args = mesh.from_local((eval_keys, iterations))
         total = np.zeros((u, 2 * e), np.float64)
         alive = np.ones((u, 2 * e), bool)
@@ -338,10 +377,6 @@ class HostCollector:
         if self._vec is not None:
             self._vec.close()
             self._vec = None
-
-    def _set_lanes(self, identity: np.ndarray):
-        self._unique, self._position = lane_groups(identity)
-        self._ensure_envs(len(self._unique))
 
     def _ensure_envs(self, unique_lanes: int):
         total = unique_lanes * self.spec.num_envs

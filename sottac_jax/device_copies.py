@@ -1,7 +1,7 @@
 """One compile for every device: a CPU program compiled once, loaded for each other device.
 
 A lane program runs the same one-device program on each device over its own
-lanes (``drivers.LaneProgram``), so the devices' programs differ only in the
+lanes (``lanes.LaneProgram``), so the devices' programs differ only in the
 device they are placed on. XLA:CPU compiles each of them for as long as the
 first (measured: CartPole's five-seed programs took 26.1 s on two devices
 against 13.8 s on one), and what it builds is the same code: the device is

@@ -1,7 +1,6 @@
-"""Drivers: a learner and a collector composed over lanes, laid over the local devices.
+"""Drivers: a learner and a collector composed over lanes (``sottac_jax.lanes``).
 
-A lane is one (hyperparameter point, seed): its ``HParams`` and its raw PRNG
-key. A driver runs every lane of one static configuration in one
+A driver runs every lane of one static configuration in one
 ``jit(vmap(...))`` program per phase (init, a chunk of iterations,
 evaluation), its lane axis sharded over a one-dimensional device mesh
 (``LaneMesh``). ``make_driver`` picks the driver for the env family:
@@ -11,246 +10,27 @@ evaluation), its lane axis sharded over a one-dimensional device mesh
 - ``HostDriver``: the host collector (gymnasium) and one jitted update per
   iteration.
 
-Both take and return the same ``RunState`` and metrics, so the host loop in
-``sottac_jax.run`` does not know which one it drives.
+Both are a ``Driver``: they take and return the same ``RunState`` and
+metrics, and an iteration is the same ``rollout`` then ``update`` in both,
+so the host loop in ``sottac_jax.run`` and the phase timing in
+``sottac_jax.phases`` do not know which one they drive.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import time
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import flax.struct
 import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
-from sottac_jax import collectors, device_copies, envs, learner, processes
+from sottac_jax import collectors, envs, learner, processes
+from sottac_jax.config import TrainConfig
 from sottac_jax.episodes import EpisodeStats, EvalMetrics, Transition
-from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView, stack_hparams
-
-LANE_AXIS = "lanes"
-
-
-class LaneMesh:
-    """A one-dimensional mesh over the lane axis of every input and output.
-
-    ``width(n)`` is the number of lanes a program runs for ``n`` real ones:
-    a multiple of the device count with at least two lanes per device,
-    because on XLA:CPU a vmap of width 1 rounds differently from a lane of a
-    wider one (the simplifier drops the batch dimension and the dot over the
-    samples sums in another order), and lanes of widths >= 2 agree bit for
-    bit. The extra lanes are copies of the first and are dropped from every
-    output by the caller.
-    """
-
-    def __init__(self, devices=None):
-        self.devices = list(jax.devices() if devices is None else devices)
-        self.mesh = jax.sharding.Mesh(np.asarray(self.devices), (LANE_AXIS,))
-        self.lane = NamedSharding(self.mesh, PartitionSpec(LANE_AXIS))
-        self.replicated = NamedSharding(self.mesh, PartitionSpec())
-
-    @classmethod
-    def for_lanes(cls, lanes: int, devices=None, side_by_side: bool = True) -> "LaneMesh":
-        """The mesh for programs of up to ``lanes`` real lanes: ``devices`` when given; otherwise
-        from each process the same number of its devices, as many as hold two real lanes each
-        (at least one; one CPU device where the env's programs must not run
-        ``side_by_side``, ``EnvSpec``). More devices would only run padding lanes (a lone
-        seed on two devices is four lanes, two of them copies), and each takes memory and
-        a load of every program (``device_copies``)."""
-        if devices is None:
-            by_process: dict[int, list] = {}
-            for d in jax.devices():
-                by_process.setdefault(d.process_index, []).append(d)
-            fewest = min(len(ds) for ds in by_process.values())
-            k = max(1, min(fewest, lanes // (2 * len(by_process))))
-            if not side_by_side and jax.devices()[0].platform == "cpu":
-                k = 1
-            devices = [d for p in sorted(by_process) for d in by_process[p][:k]]
-        return cls(devices)
-
-    @classmethod
-    def for_config(cls, config, lanes: int | None = None, devices=None) -> "LaneMesh":
-        """``for_lanes`` for a run of ``config``: ``lanes`` real lanes (default: one per seed)."""
-        return cls.for_lanes(len(config.seeds) if lanes is None else lanes, devices,
-                             envs.get_spec(config.env).side_by_side)
-
-    @property
-    def num_devices(self) -> int:
-        return len(self.devices)
-
-    def width(self, lanes: int) -> int:
-        per_device = max(2, math.ceil(lanes / self.num_devices))
-        return per_device * self.num_devices
-
-    def put(self, tree):
-        """Host arrays over all lanes (leading axis), split over the lanes' devices; under
-        several processes each places the lanes of its own devices."""
-        return jax.tree.map(lambda x: jax.make_array_from_callback(np.shape(x), self.lane, lambda i: np.asarray(x)[i]),
-                            tree)
-
-    def local_lanes(self, width: int) -> slice:
-        """Which of ``width`` lanes this process's devices hold (all of them on one process)."""
-        owners = [d.process_index for d in self.devices]
-        if owners != sorted(owners):  # so that all-gathered lanes (in process order) are in lane order
-            raise ValueError(f"the lane mesh's devices are not in process order: {owners}")
-        mine = [i for i, _ in processes.local_devices(self.devices)]
-        k = width // self.num_devices
-        return slice(mine[0] * k, (mine[-1] + 1) * k)
-
-    def to_local(self, tree):
-        """This process's lanes of lane-sharded arrays, as numpy (all lanes on one process)."""
-        if processes.count() == 1:
-            return jax.tree.map(np.asarray, tree)
-
-        def mine(x):
-            shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
-            return np.concatenate([np.asarray(s.data) for s in shards])
-
-        return jax.tree.map(mine, tree)
-
-    def from_local(self, tree):
-        """Host arrays of this process's lanes as lane-sharded arrays over all of them (unchanged
-        on one process, where they are all the lanes)."""
-        if processes.count() == 1:
-            return tree
-        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.lane, np.asarray(x)), tree)
-
-    def jit(self, fn, lane_args: tuple[bool, ...], donate_argnums=()) -> "LaneProgram":
-        """``fn`` compiled over the lanes: argument ``i`` split over them where
-        ``lane_args[i]`` (the same on every device otherwise), every output
-        split over them (``LaneProgram``)."""
-        donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
-        return LaneProgram(self, fn, tuple(lane_args), donate)
-
-
-class LaneProgram:
-    """A jitted lane function laid over a ``LaneMesh``; inputs and outputs sharded over the lanes.
-
-    On one device it is ``jax.jit`` with the lane shardings. On several,
-    every device runs the one-device program over its own lanes, and the
-    outputs are assembled without a copy into arrays sharded over the lane
-    axis (``mesh.lane``). Why not one program partitioned over the mesh: on
-    XLA:CPU the partitioned program (jit shardings, ``shard_map`` and
-    ``pmap`` alike, measured) fuses differently and rounds differently from
-    the one-device program, so a lane would not give the numbers it gives on
-    one device, while the one-device program gives every lane bit for bit
-    at any width >= 2. XLA compiles the program once, for the first device;
-    the others load that executable (``device_copies``).
-    """
-
-    def __init__(self, mesh: LaneMesh, fn, lane_args: tuple[bool, ...], donate_argnums: tuple[int, ...] = (),
-                 executables: list | None = None):
-        self.mesh, self.fn, self.lane_args, self.donate_argnums = mesh, fn, lane_args, donate_argnums
-        if mesh.num_devices == 1:
-            shardings = tuple(mesh.lane if lane else mesh.replicated for lane in lane_args)
-            self._jit = jax.jit(fn, in_shardings=shardings, out_shardings=mesh.lane, donate_argnums=donate_argnums)
-        else:
-            self._jit = jax.jit(fn, donate_argnums=donate_argnums)
-        self._executables = executables
-
-    def eval_shape(self, *args):
-        """The outputs' ``ShapeDtypeStruct`` s over all lanes."""
-        return jax.eval_shape(self.fn, *args)
-
-    def lower(self, *args) -> "LoweredLanes":
-        """The program for these arguments (arrays or ``ShapeDtypeStruct`` s over all lanes), one per
-        device this process drives."""
-        devices = [d for _, d in processes.local_devices(self.mesh.devices)]
-        return LoweredLanes(self, [self._jit.lower(*part) for part in self._split(args)], devices)
-
-    def __call__(self, *args):
-        if self.mesh.num_devices == 1:
-            return (self._executables[0] if self._executables else self._jit)(*args)
-        parts = self._split(args)
-        run = self._executables or [self._jit] * len(parts)
-        return self._assemble([f(*part) for f, part in zip(run, parts)])
-
-    def _split(self, args) -> list[tuple]:
-        """The arguments of each device this process drives: its lanes of the lane
-        arguments, the others whole."""
-        if self.mesh.num_devices == 1:
-            return [args]
-        devices = self.mesh.devices
-        if len(args) != len(self.lane_args):
-            raise TypeError(f"this lane program takes {len(self.lane_args)} arguments, got {len(args)}")
-
-        def part(x, d: int, lane: bool):
-            device = devices[d]
-            if lane and np.shape(x)[0] % len(devices):
-                raise ValueError(f"{np.shape(x)[0]} lanes cannot be split over {len(devices)} devices; "
-                                 "pad them to LaneMesh.width(n)")
-            if isinstance(x, jax.ShapeDtypeStruct):
-                shape = (x.shape[0] // len(devices),) + x.shape[1:] if lane else x.shape
-                return jax.ShapeDtypeStruct(shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(device))
-            if not lane:
-                return jax.device_put(x, device)
-            if isinstance(x, jax.Array) and x.sharding == self.mesh.lane:
-                return next(s.data for s in x.addressable_shards if s.device == device)
-            k = np.shape(x)[0] // len(devices)
-            return jax.device_put(x[d * k:(d + 1) * k], device)
-
-        return [tuple(jax.tree.map(lambda x, d=d, lane=lane: part(x, d, lane), a)
-                      for a, lane in zip(args, self.lane_args)) for d, _ in processes.local_devices(devices)]
-
-    def _assemble(self, outs: list):
-        # Every device holds as many lanes; under several processes only this one's are in outs.
-        def whole(*parts):
-            shape = (parts[0].shape[0] * self.mesh.num_devices,) + parts[0].shape[1:]
-            return jax.make_array_from_single_device_arrays(shape, self.mesh.lane, list(parts))
-
-        return jax.tree.map(whole, *outs)
-
-
-class LoweredLanes:
-    """A ``LaneProgram`` lowered for its arguments: one ``jax.stages.Lowered`` per device this
-    process drives (``devices``, in the same order)."""
-
-    def __init__(self, program: LaneProgram, lowered: list, devices: list):
-        self.program, self.lowered, self.devices = program, lowered, devices
-
-    def compile(self) -> LaneProgram:
-        """The program with every device's executable: the first device's compiled, loaded again
-        for the others (``device_copies``)."""
-        executables = device_copies.compile_all(self.lowered, self.devices)
-        p = self.program
-        return LaneProgram(p.mesh, p.fn, p.lane_args, p.donate_argnums, executables)
-
-
-class Lanes(NamedTuple):
-    """The per-lane inputs: raw keys ``[L, 2]`` and ``HParams`` of ``[L]`` leaves."""
-
-    keys: np.ndarray
-    hparams: HParams
-
-    def pad(self, width: int) -> "Lanes":
-        """``width`` lanes: these, then copies of the first."""
-        return pad_lanes(self, width)
-
-
-def pad_lanes(tree, width: int):
-    """Host arrays of ``n`` lanes (leading axis) as ``width``: these, then copies of the first.
-
-    A padding lane runs what the first runs, bit for bit (``LaneMesh``), so
-    a state saved without its padding (``real_lanes``) comes back whole."""
-    n = np.shape(jax.tree.leaves(tree)[0])[0]
-    if width < n:
-        raise ValueError(f"cannot pad {n} lanes to {width}")
-    take = np.concatenate([np.arange(n), np.zeros((width - n,), int)])
-    return jax.tree.map(lambda x: np.asarray(x)[take], tree)
-
-
-def real_lanes(tree, n: int):
-    """The first ``n`` lanes of every leaf (host arrays or ``ShapeDtypeStruct`` s): without the padding."""
-    def first(x):
-        if isinstance(x, jax.ShapeDtypeStruct):
-            return jax.ShapeDtypeStruct((n,) + x.shape[1:], x.dtype)
-        return x[:n]
-
-    return jax.tree.map(first, tree)
+from sottac_jax.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes
+from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView
 
 
 @flax.struct.dataclass
@@ -263,16 +43,51 @@ class RunState:
     hparams: HParams
 
 
-def seed_keys(seeds) -> np.ndarray:
-    """``[S, 2]`` raw PRNG keys, one per run seed."""
-    return np.asarray(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.uint32)))
+@runtime_checkable
+class Driver(Protocol):
+    """What the host loop, the evaluation of a saved run and the phase timing ask of a driver.
 
+    Every state and output is over the lanes (leading axis ``L``, padded to
+    ``mesh.width``). Before ``compile`` the programs trace on their first
+    call; after it, ``init``, ``chunk`` and both evaluations (periodic and
+    final episode counts) run the programs compiled for those lanes.
+    """
 
-def config_lanes(config, seeds=None) -> Lanes:
-    """The lanes of one point: ``config``'s hyperparameters for each of ``seeds``
-    (default ``config.seeds``), unpadded."""
-    seeds = list(config.seeds if seeds is None else seeds)
-    return Lanes(seed_keys(seeds), stack_hparams([HParams.from_config(config)] * len(seeds)))
+    config: TrainConfig
+    env: Any
+    mesh: LaneMesh
+    spec: LearnerSpec
+
+    def compile(self, lanes: Lanes) -> float:
+        """Compile the programs of a run of ``lanes``; the seconds it took."""
+
+    def init(self, lanes: Lanes) -> RunState:
+        """Fresh learners and freshly reset training envs for ``lanes``."""
+
+    def state_shapes(self, lanes: Lanes) -> RunState:
+        """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s (what a checkpoint holds)."""
+
+    def restore(self, lanes: Lanes, state: RunState) -> RunState:
+        """A saved ``RunState`` (host arrays) back on the lanes' devices."""
+
+    def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
+        """One batch of every lane: ``(state with its keys and envs advanced, Transition [L, T, N, ...],
+        EpisodeStats [L])``."""
+
+    def update(self, state: RunState, traj: Transition, ep: EpisodeStats) -> tuple[RunState, IterationMetrics]:
+        """Critic then actor of every lane on its batch (``learner.update``)."""
+
+    def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
+        """``iterations_per_chunk`` iterations of ``rollout`` then ``update``; metrics ``[L, K]``."""
+
+    def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
+        """Every lane's mean return over ``num_episodes`` fresh episodes, sampled and greedy."""
+
+    def episode_returns(self, state: RunState, num_episodes: int) -> jax.Array | np.ndarray:
+        """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
+
+    def close(self) -> None:
+        """Stop whatever the driver started (env workers)."""
 
 
 def _collector_key(key):
@@ -280,10 +95,27 @@ def _collector_key(key):
     return jax.random.split(key, 5)[2]
 
 
+def _hparam_shapes(lanes: Lanes) -> HParams:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
+
+
+def _eval_counts(config) -> list[int]:
+    """The episode counts a run evaluates with: periodic and final."""
+    return sorted({config.eval_episodes, config.final_eval_episodes})
+
+
+class JaxPrograms(NamedTuple):
+    """A ``JaxDriver``'s programs of a run: traced on their first call, or compiled for one set of lanes."""
+
+    init: LaneProgram
+    chunk: LaneProgram
+    evaluate: dict[int, LaneProgram]  # by episode count
+
+
 class JaxDriver:
     """Environments stepped inside the jitted scan (gymnax, brax/MJX)."""
 
-    def __init__(self, config, env, mesh: LaneMesh | None = None):
+    def __init__(self, config: TrainConfig, env, mesh: LaneMesh | None = None):
         self.config = config
         self.env = env
         self.mesh = mesh or LaneMesh.for_config(config)
@@ -298,63 +130,85 @@ class JaxDriver:
                 hparams=hp,
             )
 
-        def iteration(state: RunState, _):
+        def rollout_lane(state: RunState):
             key, k_roll = jax.random.split(state.learner.key)
             carry, traj, ep = collectors.scan_rollout(spec, state.hparams, env, state.learner, state.env, k_roll)
-            new, metrics = learner.update(spec, state.hparams, state.learner.replace(key=key), traj, ep)
-            return state.replace(learner=new, env=carry), metrics
+            return state.replace(learner=state.learner.replace(key=key), env=carry), traj, ep
+
+        def update_lane(state: RunState, traj: Transition, ep: EpisodeStats):
+            new, metrics = learner.update(spec, state.hparams, state.learner, traj, ep)
+            return state.replace(learner=new), metrics
 
         def chunk(state: RunState):
-            return jax.lax.scan(iteration, state, None, length=k)
+            return jax.lax.scan(lambda s, _: update_lane(*rollout_lane(s)), state, None, length=k)
 
+        self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
         # Lanes initialise one after another (lax.map, not vmap): on jaxlib 0.10 the
         # orthogonal initialisers' batched QRs run side by side and can deadlock
         # XLA:CPU's intra-op thread pool (every worker waits in ParallelBatchMap).
-        self._init = self._init_fn = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
-        self._chunk = self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0)
-        self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
-        self._eval = {}
-        self._returns = {}
+        self._jitted = JaxPrograms(
+            init=self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True)),
+            chunk=self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0),
+            evaluate={},
+        )
+        self._compiled: JaxPrograms | None = None
+        self._rollout = self.mesh.jit(jax.vmap(rollout_lane), (True,))
+        self._update = self.mesh.jit(jax.vmap(update_lane), (True, True, True))
+        self._returns: dict[int, LaneProgram] = {}
 
-    def _eval_fn(self, num_episodes: int):
-        if num_episodes not in self._eval:
+    def _jitted_evaluate(self, num_episodes: int) -> LaneProgram:
+        if num_episodes not in self._jitted.evaluate:
             fn = jax.vmap(functools.partial(self._eval_lane, n=num_episodes))
-            self._eval[num_episodes] = self.mesh.jit(fn, (True,))
-        return self._eval[num_episodes]
+            self._jitted.evaluate[num_episodes] = self.mesh.jit(fn, (True,))
+        return self._jitted.evaluate[num_episodes]
 
-    def lower(self, lanes: Lanes) -> dict:
+    def _programs(self) -> JaxPrograms:
+        return self._jitted if self._compiled is None else self._compiled
+
+    def lower(self, lanes: Lanes) -> dict[str | int, LoweredLanes]:
         """``{"init", "chunk", episodes: LoweredLanes}``: the programs a run compiles for ``lanes``,
         one evaluation per episode count (periodic and final)."""
-        shapes = self._init_fn.eval_shape(lanes.hparams, lanes.keys)
-        lowered = {"init": self._init_fn.lower(lanes.hparams, lanes.keys), "chunk": self._chunk.lower(shapes)}
-        for n in sorted({self.config.eval_episodes, self.config.final_eval_episodes}):
-            lowered[n] = self._eval_fn(n).lower(shapes)
+        shapes = self.state_shapes(lanes)
+        lowered = {"init": self._jitted.init.lower(lanes.hparams, lanes.keys),
+                   "chunk": self._jitted.chunk.lower(shapes)}
+        for n in _eval_counts(self.config):
+            lowered[n] = self._jitted_evaluate(n).lower(shapes)
         return lowered
 
     def compile(self, lanes: Lanes) -> float:
         """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
         start = time.perf_counter()
         programs = {name: low.compile() for name, low in self.lower(lanes).items()}
-        self._init, self._chunk = programs.pop("init"), programs.pop("chunk")
-        self._eval.update(programs)
+        self._compiled = JaxPrograms(init=programs.pop("init"), chunk=programs.pop("chunk"), evaluate=programs)
         return time.perf_counter() - start
 
     def init(self, lanes: Lanes) -> RunState:
-        return self._init(lanes.hparams, lanes.keys)
+        return self._programs().init(lanes.hparams, lanes.keys)
 
     def state_shapes(self, lanes: Lanes) -> RunState:
         """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s (what a checkpoint holds)."""
-        return self._init_fn.eval_shape(lanes.hparams, lanes.keys)
+        return self._jitted.init.eval_shape(lanes.hparams, lanes.keys)
 
     def restore(self, lanes: Lanes, state: RunState) -> RunState:
         """A saved ``RunState`` (host arrays) back on the lanes' devices, to continue exactly."""
         return self.mesh.put(state)
 
+    def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
+        """One batch of every lane, as an iteration of ``chunk`` collects it (not donated)."""
+        return self._rollout(state)
+
+    def update(self, state: RunState, traj: Transition, ep: EpisodeStats) -> tuple[RunState, IterationMetrics]:
+        """Critic then actor of every lane on its batch, as an iteration of ``chunk`` (not donated)."""
+        return self._update(state, traj, ep)
+
     def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
-        return self._chunk(state)
+        """``iterations_per_chunk`` iterations in one ``lax.scan``; ``state`` is donated."""
+        return self._programs().chunk(state)
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
-        return self._eval_fn(num_episodes)(state)
+        if self._compiled is not None and num_episodes in self._compiled.evaluate:
+            return self._compiled.evaluate[num_episodes](state)
+        return self._jitted_evaluate(num_episodes)(state)
 
     def episode_returns(self, state: RunState, num_episodes: int) -> jax.Array:
         """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
@@ -368,6 +222,14 @@ class JaxDriver:
         pass
 
 
+class HostPrograms(NamedTuple):
+    """A ``HostDriver``'s programs: traced on their first call, or compiled for one set of lanes."""
+
+    init: LaneProgram  # (hparams, keys) -> LearnerState
+    begin: LaneProgram  # LearnerState -> (LearnerState with its key advanced, step keys [L, T, 2])
+    update: LaneProgram  # (hparams, LearnerState, Transition, EpisodeStats) -> (LearnerState, metrics)
+
+
 class HostDriver:
     """Host-stepped environments (gymnasium): the host collector, one jitted update.
 
@@ -379,7 +241,7 @@ class HostDriver:
     (``LaneMesh.local_lanes``), and the evaluations are all-gathered.
     """
 
-    def __init__(self, config, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
+    def __init__(self, config: TrainConfig, env, mesh: LaneMesh | None = None, num_workers: int | None = None):
         self.config = config
         self.env = env
         self.mesh = mesh or LaneMesh.for_config(config)
@@ -398,31 +260,39 @@ class HostDriver:
             hp, key = args
             return learner.init(spec, hp, key)
 
-        self._init = self._init_fn = self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True))
-        self._begin = self.mesh.jit(jax.vmap(begin_rollout), (True,))
-        self._update = self.mesh.jit(
-            jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True), donate_argnums=1
+        self._jitted = HostPrograms(
+            init=self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True)),
+            begin=self.mesh.jit(jax.vmap(begin_rollout), (True,)),
+            update=self.mesh.jit(jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True),
+                                 donate_argnums=1),
         )
+        self._compiled: HostPrograms | None = None
+
+    def _programs(self) -> HostPrograms:
+        return self._jitted if self._compiled is None else self._compiled
 
     def compile(self, lanes: Lanes) -> float:
         """Start the env workers; compile init, act, update and evaluation's act for ``lanes``."""
         start = time.perf_counter()
-        shapes = self._init.eval_shape(lanes.hparams, lanes.keys)
-        hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
+        jitted = self._jitted
+        shapes = jitted.init.eval_shape(lanes.hparams, lanes.keys)
+        hp = _hparam_shapes(lanes)
         self._identity = collectors.lane_identity(*self._local(lanes))
-        self.collector._set_lanes(self._identity)
-        traj, ep = self._batch_shapes(lanes.keys.shape[0])
-        step_keys = self._begin.eval_shape(shapes)[1]
+        self.collector.set_lanes(self._identity)
+        traj, ep = self.collector.batch_shapes(lanes.keys.shape[0])
+        step_keys = jitted.begin.eval_shape(shapes)[1]
         view = PolicyView(shapes.policy_params, shapes.obs_stats)
-        self.collector.compile(hp, view, step_keys, sorted({self.config.eval_episodes, self.config.final_eval_episodes}))
-        self._init = self._init.lower(lanes.hparams, lanes.keys).compile()
-        self._begin = self._begin.lower(shapes).compile()
-        self._update = self._update.lower(hp, shapes, traj, ep).compile()
+        self.collector.compile(hp, view, step_keys, _eval_counts(self.config))
+        self._compiled = HostPrograms(
+            init=jitted.init.lower(lanes.hparams, lanes.keys).compile(),
+            begin=jitted.begin.lower(shapes).compile(),
+            update=jitted.update.lower(hp, shapes, traj, ep).compile(),
+        )
         return time.perf_counter() - start
 
     def init(self, lanes: Lanes) -> RunState:
         """Fresh learners for the lanes and freshly seeded, reset training envs."""
-        state = self._init(lanes.hparams, lanes.keys)
+        state = self._programs().init(lanes.hparams, lanes.keys)
         mine = self._local(lanes)
         self._identity = collectors.lane_identity(*mine)
         # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
@@ -432,9 +302,8 @@ class HostDriver:
     def state_shapes(self, lanes: Lanes) -> RunState:
         """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners and
         hyperparameters (a gymnasium env cannot be saved)."""
-        learner_shapes = self._init_fn.eval_shape(lanes.hparams, lanes.keys)
-        hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
-        return RunState(learner=learner_shapes, env=None, hparams=hp)
+        learner_shapes = self._jitted.init.eval_shape(lanes.hparams, lanes.keys)
+        return RunState(learner=learner_shapes, env=None, hparams=_hparam_shapes(lanes))
 
     def restore(self, lanes: Lanes, state: RunState) -> RunState:
         """A saved ``RunState``'s learners back on the devices, with fresh training envs.
@@ -452,14 +321,14 @@ class HostDriver:
 
     def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
         """One batch of every lane: ``(state with its keys advanced, Transition [L, T, N, ...], EpisodeStats [L])``."""
-        ls, step_keys = self._begin(state.learner)
+        ls, step_keys = self._programs().begin(state.learner)
         traj, ep = self.collector.rollout(state.hparams, PolicyView(ls.policy_params, ls.obs_stats), step_keys)
         return state.replace(learner=ls), traj, ep
 
     def update(self, state: RunState, traj: Transition, ep: EpisodeStats) -> tuple[RunState, IterationMetrics]:
-        """Critic then actor of every lane on its batch."""
+        """Critic then actor of every lane on its batch; ``state.learner`` is donated."""
         t0 = time.perf_counter()
-        ls, metrics = self._update(state.hparams, state.learner, *self.mesh.from_local((traj, ep)))
+        ls, metrics = self._programs().update(state.hparams, state.learner, *self.mesh.from_local((traj, ep)))
         jax.block_until_ready(ls.policy_params)
         self.timing.update_s += time.perf_counter() - t0
         return state.replace(learner=ls), metrics
@@ -495,25 +364,8 @@ class HostDriver:
     def close(self):
         self.collector.close()
 
-    def _batch_shapes(self, lanes: int):
-        cfg, space = self.config, self.env.action_space
-        horizon, n, obs_dim = cfg.rollout_steps, cfg.num_envs, self.env.obs_dim
-        act_shape = () if space.discrete else (space.action_dim,)
-        sds = jax.ShapeDtypeStruct
-        traj = Transition(
-            obs=sds((lanes, horizon, n, obs_dim), jnp.float32),
-            action=sds((lanes, horizon, n) + act_shape, jnp.int32 if space.discrete else jnp.float32),
-            reward=sds((lanes, horizon, n), jnp.float32),
-            terminated=sds((lanes, horizon, n), jnp.bool_),
-            truncated=sds((lanes, horizon, n), jnp.bool_),
-            next_obs=sds((lanes, horizon, n, obs_dim), jnp.float32),
-            time_index=sds((lanes, horizon, n), jnp.int32),
-        )
-        ep = EpisodeStats(sds((lanes,), jnp.float32), sds((lanes,), jnp.float32), sds((lanes,), jnp.int32))
-        return traj, ep
 
-
-def make_driver(config, mesh: LaneMesh | None = None, num_workers: int | None = None):
+def make_driver(config: TrainConfig, mesh: LaneMesh | None = None, num_workers: int | None = None) -> Driver:
     """The driver for ``config.env``'s family."""
     spec = envs.get_spec(config.env)
     env = spec.make()

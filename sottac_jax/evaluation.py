@@ -19,7 +19,8 @@ import numpy as np
 
 from sottac_jax import run_folder
 from sottac_jax.checkpoints import Checkpointer
-from sottac_jax.drivers import LaneMesh, make_driver, pad_lanes, real_lanes
+from sottac_jax.drivers import make_driver
+from sottac_jax.lanes import LaneMesh, pad_lanes, real_lanes
 from sottac_jax.run import grid_points, group_lane_ids, group_lanes, groups_of, load_run
 
 EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys

@@ -3,8 +3,9 @@
 ``phase_seconds(config)`` builds the driver of ``config`` (all its seeds as
 lanes), then times, each as its own jitted ``vmap`` over the lanes:
 
-- ``rollout``: one batch (``collectors.scan_rollout``, or the host
-  collector stepping gymnasium for a host env);
+- ``rollout``: one batch, as the driver's iteration collects it
+  (``Driver.rollout``: the scan collector, or the host collector stepping
+  gymnasium for a host env);
 - ``critic``: the critic's TD(0) epochs on that batch (``learner.critic_update``);
 - ``update``: the whole learner update (critic, then the actor step with its
   operator and solver); ``actor`` is ``update - critic``.
@@ -22,8 +23,9 @@ import time
 import jax
 import numpy as np
 
-from sottac_jax import collectors, learner
-from sottac_jax.drivers import HostDriver, LaneMesh, config_lanes, make_driver
+from sottac_jax import learner
+from sottac_jax.drivers import make_driver
+from sottac_jax.lanes import LaneMesh, config_lanes
 from sottac_jax.run import seed_lanes
 
 
@@ -47,23 +49,12 @@ def phase_seconds(config, repeats: int = 5, devices=None) -> dict[str, float]:
     try:
         driver.compile(lanes)
         state = driver.init(lanes)
-        if isinstance(driver, HostDriver):
-            def rollout():
-                return driver.rollout(state)[1].reward
-            _, traj, ep = driver.rollout(state)
-            ls, hp = state.learner, state.hparams
-        else:
-            env = driver.env
+        _, traj, ep = driver.rollout(state)
+        ls, hp = state.learner, state.hparams
 
-            def lane_rollout(s):
-                return collectors.scan_rollout(spec, s.hparams, env, s.learner, s.env, s.learner.key)
+        def rollout():
+            return driver.rollout(state)[1].reward
 
-            rollout_fn = mesh.jit(jax.vmap(lane_rollout), (True,))
-
-            def rollout():
-                return rollout_fn(state)[1].reward
-            _, traj, ep = rollout_fn(state)
-            ls, hp = state.learner, state.hparams
         critic_fn = mesh.jit(jax.vmap(lambda h, s, t: learner.critic_update(
             spec, h, s.critic_params, s.critic_opt_state, t, s.key)[2]), (True, True, True))
         update_fn = mesh.jit(jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True))

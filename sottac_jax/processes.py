@@ -2,7 +2,7 @@
 
 Every process runs the same command with the same flags. ``initialize``
 joins them (``jax.distributed.initialize``), after which ``jax.devices()``
-lists every process's devices and ``drivers.LaneMesh`` lays the lanes over
+lists every process's devices and ``lanes.LaneMesh`` lays the lanes over
 all of them: each process computes the lanes on its own devices, with the
 one-device program, so a lane gives the numbers it gives in a one-process
 run. The host loop of every process sees every lane's outputs (``to_host``

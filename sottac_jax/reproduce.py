@@ -27,7 +27,8 @@ def check(configs: dict[str, dict], out_dir: Path):
 
 def policy_dim(config) -> int:
     """The number of policy parameters of ``config`` (one seed)."""
-    from sottac_jax.drivers import config_lanes, make_driver
+    from sottac_jax.drivers import make_driver
+    from sottac_jax.lanes import config_lanes
 
     driver = make_driver(config)
     try:

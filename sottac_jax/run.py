@@ -42,9 +42,10 @@ import numpy as np
 
 from sottac_jax import envs, processes, run_folder
 from sottac_jax.config import TrainConfig
-from sottac_jax.drivers import LaneMesh, Lanes, make_driver, pad_lanes, real_lanes, seed_keys
+from sottac_jax.drivers import make_driver
 from sottac_jax.episodes import EvalMetrics
 from sottac_jax.interrupts import RunInterrupted, StopRequest
+from sottac_jax.lanes import LaneMesh, Lanes, pad_lanes, real_lanes, seed_keys
 from sottac_jax.learner import TRACED, HParams, IterationMetrics, stack_hparams
 
 # The metrics.csv columns, from the metrics types (``finite`` is a check, not a column).

@@ -27,7 +27,8 @@ import pytest
 from conftest import ravel
 from sottac_jax import critics, envs, ppo, trust_region
 from sottac_jax.defaults import default_config
-from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
+from sottac_jax.drivers import JaxDriver
+from sottac_jax.lanes import LaneMesh, config_lanes
 from sottac_jax.run import seed_lanes
 from sottac_jax.methods import ActorBatch, ActorConfig, actor_step
 from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP

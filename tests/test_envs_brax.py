@@ -211,7 +211,8 @@ def _reacher_config(**overrides):
 
 def test_train_chunk_on_reacher_is_finite():
     """One jitted training chunk through the scan driver: finite metrics, episodes counted."""
-    from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
+    from sottac_jax.drivers import JaxDriver
+    from sottac_jax.lanes import LaneMesh, config_lanes
 
     config = _reacher_config(num_envs=4, rollout_steps=50, iterations_per_chunk=1, critic_epochs=2)
     driver = JaxDriver(config, make_env("reacher"), LaneMesh())

@@ -17,7 +17,8 @@ import pytest
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
-from sottac_jax.drivers import HostDriver, config_lanes
+from sottac_jax.drivers import HostDriver
+from sottac_jax.lanes import config_lanes
 from sottac_jax.envs.host_vector import TRAIN_STREAM, HostVectorEnv, env_seeds
 from sottac_jax.run import seed_lanes
 

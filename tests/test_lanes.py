@@ -21,7 +21,7 @@ from sottac_jax import xla_cpu
 from sottac_jax.defaults import default_config
 from sottac_jax.envs import make_env
 from sottac_jax import learner
-from sottac_jax.drivers import seed_keys
+from sottac_jax.lanes import seed_keys
 from sottac_jax.episodes import EpisodeStats, Transition
 from sottac_jax.learner import HParams, LearnerSpec
 

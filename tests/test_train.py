@@ -16,7 +16,8 @@ from experiments import train as cli
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax import collectors, learner
-from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
+from sottac_jax.drivers import JaxDriver
+from sottac_jax.lanes import LaneMesh, config_lanes
 from sottac_jax.learner import HParams, LearnerSpec
 from sottac_jax.run import NonFiniteError, run_experiment, seed_lanes
 
