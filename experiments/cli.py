@@ -21,6 +21,7 @@ from sottac_jax.config import TrainConfig
 from sottac_jax.defaults import default_config
 from sottac_jax.methods import METHODS
 from sottac_jax.run import RunOptions
+from sottac_jax.run_record import config_diff, load_run
 
 SPECIAL = {"env", "method", "seeds", "total_steps"}
 
@@ -203,14 +204,12 @@ def resumed_config(args: argparse.Namespace, grid: dict | None = None) -> tuple[
     ``--resume`` differs from the saved run's value (a resumed run keeps its
     configuration; the error names each such flag).
     """
-    from sottac_jax.run import load_run
-
     if args.out is not None:
         raise ValueError("give --resume DIR or --out DIR, not both: a resumed run writes into its own folder")
     saved, saved_grid = load_run(args.resume)
     given = {"env": args.env, "method": args.method, "seeds": None if args.seeds is None else tuple(args.seeds),
              **given_overrides(args)}
-    diff = [(name, value) for name, value in given.items() if value is not None and getattr(saved, name) != value]
+    diff = [(name, value) for name, (_, value) in config_diff(saved, {n: v for n, v in given.items() if v is not None}).items()]
     if grid is not None and grid != saved_grid:
         diff.append(("grid", grid))
     if diff:

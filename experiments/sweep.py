@@ -23,7 +23,10 @@ import typing
 from pathlib import Path
 
 from experiments import cli
+from sottac_jax import run
 from sottac_jax.config import TrainConfig
+from sottac_jax.sinks import compile_said, lanes_said
+from sottac_jax.sweep import sweepable, validate_grid
 
 
 PROG = "python -m experiments.sweep"
@@ -54,8 +57,6 @@ def _parse_value(name: str, text: str):
 
 def parse_grid(specs: list[str]) -> dict[str, tuple]:
     """``["actor_lr=3,6", ...]`` as ``{"actor_lr": (3.0, 6.0)}``; ``ValueError`` when malformed."""
-    from sottac_jax.sweep import sweepable
-
     if not specs:
         raise ValueError("give at least one --grid NAME=V1,V2,...")
     grid: dict[str, tuple] = {}
@@ -78,9 +79,6 @@ def parse_grid(specs: list[str]) -> dict[str, tuple]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from sottac_jax import run
-    from sottac_jax.sweep import validate_grid
-
     try:
         options = cli.run_options(args)
         if args.resume:
@@ -107,14 +105,14 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = cli.run_or_exit(PROG, out, start)
     if summary is None or not cli.is_writer():
         return code
-    print(f"wrote {out}: {len(summary['points'])} points x {len(config.seeds)} seeds = {summary['lanes']} lanes "
+    print(f"wrote {out}: {len(summary['points'])} points x {len(config.seeds)} seeds = {lanes_said(summary['lanes'])} "
           f"on {summary['devices']} device(s)")
     for e in summary["points"]:
         values = ", ".join(f"{k}={e[k]}" for k in grid)
         mean = "diverged" if e["final_return_mean"] is None else f"{e['final_return_mean']:.1f} ± {e['final_return_std']:.1f}"
         print(f"  {values}: final return {mean}" + (" (some seeds non-finite)" if e["status"] != "ok" else ""))
-    print(f"  compile {summary['compile_s']:.1f} s, run {summary['wall_s']:.1f} s,"
-          f" {summary['env_steps_per_s']:,.0f} env-steps/s (all lanes)")
+    print(f"  {compile_said(summary)}, run {summary['wall_s']:.1f} s, {summary['env_steps_per_s']:,.0f} env-steps/s "
+          "(all lanes)")
     return 0
 
 

@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 
 from experiments import cli
+from sottac_jax import run
+from sottac_jax.sinks import compile_said
 
 PROG = "python -m experiments.train"
 
@@ -31,8 +33,6 @@ def build_parser(argv=None):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from sottac_jax import run
-
     try:
         options = cli.run_options(args)
         if args.resume:
@@ -52,15 +52,16 @@ def main(argv: list[str] | None = None) -> int:
     if summary is None or not cli.is_writer():
         return code
     print(f"wrote {out}")
+    threshold = summary["return_threshold"]
     for s in summary["seeds"]:
+        reached = s["steps_to_threshold"]
+        when = ("never reached" if reached is None else f"reached at {reached:,} steps") if threshold is not None else None
         print(
-            f"  seed {s['seed']:>5}: final return {s['final_return']:.1f} (greedy {s['final_greedy_return']:.1f}),"
-            f" steps to threshold {s['steps_to_threshold']}"
+            f"  seed {s['seed']:>5}: final return {s['final_return']:.1f} (greedy {s['final_greedy_return']:.1f}), "
+            + (f"threshold {threshold:g} {when}" if when else "no threshold for this env")
         )
-    print(
-        f"  compile {summary['compile_s']:.1f} s, run {summary['wall_s']:.1f} s,"
-        f" {summary['env_steps_per_s']:,.0f} env-steps/s (all seeds)"
-    )
+    print(f"  {compile_said(summary)}, run {summary['wall_s']:.1f} s, {summary['env_steps_per_s']:,.0f} env-steps/s "
+          "(all seeds)")
     return 0
 
 

@@ -29,7 +29,10 @@ import numpy as np
 
 from sottac_jax import envs, run_folder, stats
 from sottac_jax.config import TrainConfig
-from sottac_jax.run import RunOptions, load_run, resume, run_experiment
+from sottac_jax.phases import phase_seconds
+from sottac_jax.run import RunOptions, resume, run_experiment
+from sottac_jax.run_record import config_diff, load_run
+from sottac_jax.summaries import per_seed_curves
 
 # The paper's colours (its Figure 1).
 COLOURS = {"vanilla": "tab:blue", "npg": "tab:green", "acgn1": "tab:red", "acgn2": "tab:orange",
@@ -48,7 +51,7 @@ def check_folders(configs: dict[str, TrainConfig], out_dir: Path):
         if not (folder / "config.json").exists():
             continue
         saved, _ = load_run(folder)
-        diff = [k for k, v in config.to_dict().items() if saved.to_dict()[k] != v]
+        diff = config_diff(saved, config)
         if diff:
             raise ValueError(f"{folder} holds a run with other settings ({', '.join(diff)}); "
                              "choose a new --out or give the same flags")
@@ -57,8 +60,6 @@ def check_folders(configs: dict[str, TrainConfig], out_dir: Path):
 def run_comparison(configs: dict[str, TrainConfig], out_dir: str | os.PathLike, progress: bool = True,
                    options: RunOptions = RunOptions(), phase_repeats: int = 5) -> dict:
     """Run (or resume, or keep) each method's run, then write the comparison's files; its summary."""
-    from sottac_jax.phases import phase_seconds
-
     out_dir = Path(out_dir)
     check_folders(configs, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -191,11 +192,7 @@ def write_comparison(out_dir: Path, result: dict, runs: dict[str, dict]):
 
 def curve(run: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(env steps [I], wall seconds [I], training return [seeds, I])`` over the iterations all seeds ran."""
-    seeds = [s["seed"] for s in run["summary"]["seeds"]]
-    per_seed = [[r for r in run["rows"] if r["seed"] == s] for s in seeds]
-    n = min(len(p) for p in per_seed)
-    steps = np.array([r["env_steps"] for r in per_seed[0][:n]])
-    ret = np.array([[r["mean_return"] for r in p[:n]] for p in per_seed])
+    steps, ret = per_seed_curves(run["rows"], [s["seed"] for s in run["summary"]["seeds"]])
     chunk_end = {int(t["env_steps"]): t["wall_s"] for t in run["timing"]}
     wall = np.interp(steps, sorted(chunk_end), [chunk_end[s] for s in sorted(chunk_end)]) if chunk_end else steps * 0.0
     return steps, wall, ret

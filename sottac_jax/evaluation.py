@@ -20,7 +20,8 @@ import numpy as np
 from sottac_jax import run_folder
 from sottac_jax.checkpoints import Checkpointer
 from sottac_jax.drivers import LaneMesh, make_driver, pad_lanes, real_lanes
-from sottac_jax.run import grid_points, group_lane_ids, group_lanes, groups_of, load_run
+from sottac_jax.grid import grid_points, group_lane_ids, group_lanes, groups_of
+from sottac_jax.run_record import load_run
 
 EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys
 
@@ -69,7 +70,7 @@ def load_saved(out_dir: str | os.PathLike, step: int | None = None, devices=None
         lanes = group_lanes(points, groups[0], list(config.seeds), mesh)
         driver = make_driver(config, mesh)
         try:
-            # A checkpoint holds the real lanes, without the padding (``run._Run.save``).
+            # A checkpoint holds the real lanes, without the padding (``run._Loop.save``).
             real = real_lanes(driver.state_shapes(lanes), len(group_lane_ids(groups[0], list(config.seeds))))
             state, loop = checkpointer.restore(step, real)
         finally:

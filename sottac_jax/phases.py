@@ -24,7 +24,7 @@ import numpy as np
 
 from sottac_jax import collectors, learner
 from sottac_jax.drivers import HostDriver, LaneMesh, config_lanes, make_driver
-from sottac_jax.run import seed_lanes
+from sottac_jax.grid import seed_lanes
 
 
 def _median_time(fn, repeats: int) -> float:

@@ -1,6 +1,7 @@
 """Sweeps: a grid of hyperparameter points × seeds, checked, summarised and written.
 
-``sottac_jax.run.run_sweep`` runs the lanes; this module says which grids
+``sottac_jax.run.run_sweep`` runs the lanes (``sottac_jax.grid`` lays them
+out); this module says which grids
 are valid (``validate_grid``), what a point's row of ``sweep.csv`` holds
 (``sweep_summary``: the final return's mean, std, median, IQM and worst seed,
 steps to threshold as ``experiments.train`` defines them, the rejected-step
@@ -15,8 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sottac_jax import run_folder
 from sottac_jax.config import TrainConfig
 from sottac_jax.learner import TRACED
+from sottac_jax.run_files import HP_PREFIX, write_metrics, write_timing
+from sottac_jax.summaries import final_stats, mean_curve_steps_to_threshold, summarize_seeds
 
 # What a grid may not sweep: they say what is compared, not how it is trained.
 NOT_SWEPT = ("env", "method", "seeds")
@@ -66,8 +70,6 @@ def traced_and_static(grid: dict) -> tuple[list[str], list[str]]:
 
 def sweep_summary(config, grid, points, seeds, rows, final, failures, threshold, common) -> dict:
     """``summary.json`` of a sweep: one entry per point, ranked by mean final return."""
-    from sottac_jax.run import HP_PREFIX, final_stats, mean_curve_steps_to_threshold, summarize_seeds
-
     entries = []
     for i, point in enumerate(points):
         own = [r for r in rows if all(r.get(HP_PREFIX + n) == v for n, v in point.values.items())]
@@ -118,9 +120,6 @@ SWEEP_COLUMNS = ("final_return_mean", "final_return_std", "final_return_median",
 
 def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, summary, threshold):
     """A finished sweep's files; ``summary.json`` last, so its status covers the rest."""
-    from sottac_jax import run_folder
-    from sottac_jax.run import HP_PREFIX, write_metrics, write_timing
-
     names = list(grid)
     write_metrics(out_dir / "metrics.csv", log.rows, extra_columns=[HP_PREFIX + n for n in names])
     write_timing(out_dir / "timing.csv", log.timing)
@@ -139,12 +138,11 @@ def _point_finals(entry) -> np.ndarray:
 
 def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
     """Final return against each swept hyperparameter (mean ± std over seeds), or a heatmap of two."""
+    # matplotlib is imported here, where a figure is drawn: it is heavy, and a run imports this module.
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sottac_jax import run_folder
 
     names = list(grid)
     title = f"{config.env} / {config.method}: final return over {len(seeds)} seeds"

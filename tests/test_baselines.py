@@ -28,7 +28,7 @@ from conftest import ravel
 from sottac_jax import critics, envs, ppo, trust_region
 from sottac_jax.defaults import default_config
 from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
-from sottac_jax.run import seed_lanes
+from sottac_jax.grid import seed_lanes
 from sottac_jax.methods import ActorBatch, ActorConfig, actor_step
 from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP
 

@@ -19,7 +19,7 @@ from sottac_jax.defaults import default_config
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
 from sottac_jax.drivers import HostDriver, config_lanes
 from sottac_jax.envs.host_vector import TRAIN_STREAM, HostVectorEnv, env_seeds
-from sottac_jax.run import seed_lanes
+from sottac_jax.grid import seed_lanes
 
 SHORT_LIMIT = 80  # LunarLander episodes end by crashes and by this limit under a near-uniform policy
 

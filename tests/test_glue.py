@@ -409,10 +409,10 @@ def _table():
 
 
 def _summarize(rows, final_sampled, final_greedy, threshold):
-    from sottac_jax.run import _Log, _run_summary
+    from sottac_jax.summaries import run_summary
 
     final = {(0, 42): (final_sampled[0], final_greedy[0]), (0, 7): (final_sampled[1], final_greedy[1])}
-    return _run_summary(_config(seeds=(42, 7)), [42, 7], _Log(rows=rows), final, {}, threshold, {})
+    return run_summary(_config(seeds=(42, 7)), [42, 7], rows, final, {}, threshold, {})
 
 
 def test_summary_definitions_on_a_hand_made_table():

@@ -8,7 +8,7 @@ import struct
 import pytest
 
 from experiments import train as cli
-from sottac_jax.run import METRIC_COLUMNS
+from sottac_jax.run_files import METRIC_COLUMNS
 from sottac_jax.tensorboard import AXES, TAGS
 
 

@@ -18,7 +18,8 @@ from sottac_jax.defaults import default_config
 from sottac_jax import collectors, learner
 from sottac_jax.drivers import JaxDriver, LaneMesh, config_lanes
 from sottac_jax.learner import HParams, LearnerSpec
-from sottac_jax.run import NonFiniteError, run_experiment, seed_lanes
+from sottac_jax.grid import seed_lanes
+from sottac_jax.run import NonFiniteError, run_experiment
 
 TINY = dict(
     num_envs=4,

@@ -1,0 +1,79 @@
+"""The grid of a run: hyperparameter points, the programs they make, and each program's lanes.
+
+A point is one assignment of the swept hyperparameters applied to the base
+config (``grid_points``). Points that differ only in traced hyperparameters
+(``learner.TRACED``) share one static configuration (``static_key``) and run
+as the lanes of one program (``groups_of``); a program's lanes are its
+points × the seeds, points outer (``group_lane_ids``), padded to the mesh's
+width (``group_lanes``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+from sottac_jax.config import TrainConfig
+from sottac_jax.drivers import LaneMesh, Lanes, seed_keys
+from sottac_jax.learner import TRACED, HParams, stack_hparams
+
+
+def seed_lanes(seeds) -> list[int]:
+    """The seeds a one-device run computes: the seeds, or one seed twice (``LaneMesh.width``)."""
+    seeds = list(seeds)
+    return seeds if len(seeds) > 1 else seeds * 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Point:
+    """One hyperparameter point: the swept values and the full config they give."""
+
+    values: dict
+    config: TrainConfig
+
+
+def grid_points(config: TrainConfig, grid: dict[str, tuple]) -> list[Point]:
+    """Every point of the product ``grid`` applied to ``config`` (validated), in grid order."""
+    names = list(grid)
+    points = []
+    for combo in itertools.product(*(grid[n] for n in names)):
+        values = dict(zip(names, combo))
+        points.append(Point(values=values, config=config.replace(**values).validate()))
+    return points
+
+
+def static_key(config: TrainConfig) -> tuple:
+    # Whether there is a trust region, or GAE, is static even though its number is traced.
+    switches = (("trust_region", config.trust_region), ("gae", config.gae))
+    return tuple((k, v) for k, v in config.to_dict().items() if k not in TRACED) + switches
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """The points of one static configuration, run as the lanes of one program."""
+
+    config: TrainConfig
+    points: tuple[int, ...]  # indices into the point list
+
+
+def groups_of(points: list[Point]) -> list[Group]:
+    """The points grouped by static configuration: one program each, in grid order."""
+    members: dict[tuple, list[int]] = {}
+    first: dict[tuple, TrainConfig] = {}
+    for i, p in enumerate(points):
+        key = static_key(p.config)
+        first.setdefault(key, p.config)
+        members.setdefault(key, []).append(i)
+    return [Group(config=first[key], points=tuple(ids)) for key, ids in members.items()]
+
+
+def group_lane_ids(group: Group, seeds) -> list[tuple[int, int]]:
+    """A program's lanes as ``(point, seed)``, points outer."""
+    return [(p, s) for p in group.points for s in seeds]
+
+
+def group_lanes(points: list[Point], group: Group, seeds, mesh: LaneMesh) -> Lanes:
+    """A program's per-lane inputs, padded to ``mesh.width``."""
+    ids = group_lane_ids(group, seeds)
+    hp = stack_hparams([HParams.from_config(points[p].config) for p, _ in ids])
+    return Lanes(seed_keys([s for _, s in ids]), hp).pad(mesh.width(len(ids)))

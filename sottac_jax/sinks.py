@@ -1,0 +1,136 @@
+"""Where a chunk's result goes: ``metrics.csv``, TensorBoard, the progress bar, a progress callback.
+
+Each sink takes a ``ChunkReport`` after every chunk (``chunk``) and is
+closed at the end (``close``); none of them changes the run's numbers. The
+checkpoints, which need the state and may stop the run, are the loop's
+(``sottac_jax.run``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Callable, NamedTuple, Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from sottac_jax import run_folder
+from sottac_jax.chunks import ChunkResult, Program
+from sottac_jax.episodes import EvalMetrics
+from sottac_jax.learner import IterationMetrics
+from sottac_jax.run_files import HP_PREFIX
+from sottac_jax.tensorboard import TensorBoardLog, lane_name
+
+
+class ChunkReport(NamedTuple):
+    """One chunk of one program, for the sinks."""
+
+    program: Program
+    result: ChunkResult
+    metrics: IterationMetrics  # host arrays, real lanes only: [lanes, k] leaves
+    timing: dict | None  # the chunk's timing.csv row; None when the program stopped in it
+    last_eval: EvalMetrics | None  # the program's latest periodic evaluation so far
+
+
+class Sink(Protocol):
+    def chunk(self, report: ChunkReport) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class MetricsCsv:
+    """``metrics.csv``: the rows so far written whole at the start, then a chunk's rows at a time."""
+
+    def __init__(self, path: Path, columns, rows: list[dict]):
+        self._stream = run_folder.MetricsStream(path, columns)
+        self._stream.rewrite(rows)
+
+    def chunk(self, report: ChunkReport):
+        self._stream.append(list(report.result.rows))
+
+    def close(self):
+        pass
+
+
+class TensorBoard:
+    """TensorBoard event files, a writer per lane (``sottac_jax.tensorboard``)."""
+
+    def __init__(self, out_dir: Path, grid: dict, points, seeds):
+        self._hp_keys = [HP_PREFIX + n for n in grid]
+        self._log = TensorBoardLog(out_dir, {(tuple(pt.values[n] for n in grid), s): lane_name(pt.values, s)
+                                             for pt in points for s in seeds})
+
+    def chunk(self, report: ChunkReport):
+        self._log.write(list(report.result.rows), self._hp_keys, report.timing, report.result.lanes_running,
+                        report.program.chunk_steps)
+
+    def close(self):
+        self._log.close()
+
+
+class ProgressFn:
+    """``progress_fn(env steps per seed, {"train/mean_return": [lanes]})`` after every chunk."""
+
+    def __init__(self, fn: Callable):
+        self._fn = fn
+
+    def chunk(self, report: ChunkReport):
+        m = report.metrics
+        self._fn(int(m.env_steps[0, -1]), {"train/mean_return": m.mean_return[:, -1]})
+
+    def close(self):
+        pass
+
+
+def _clock(seconds: float) -> str:
+    minutes, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(minutes, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+def lanes_said(n: int) -> str:
+    return f"{n} lane" if n == 1 else f"{n} lanes"
+
+
+def compile_said(summary: dict) -> str:
+    """A summary's compile seconds: this start's, and over every start when the run was resumed."""
+    starts = 1 + len(summary["resumes"])
+    if starts == 1:
+        return f"compile {summary['compile_s']:.1f} s"
+    return (f"compile {summary['last_start_compile_s']:.1f} s this start, {summary['compile_s']:.1f} s over the "
+            f"run's {starts} starts")
+
+
+class ProgressBar:
+    """A bar of env steps per seed (every seed runs them at once) with the last return and evaluation,
+    and an ETA from this process's chunk times alone (the compile, which the bar's own clock holds,
+    is left out)."""
+
+    def __init__(self, method: str, total: int, done: int, programs: int):
+        what = "env steps per seed" + (f", {programs} programs in turn" if programs > 1 else "")
+        self._bar = tqdm(total=total, initial=done, unit="step", unit_scale=True, desc=f"{method} ({what})",
+                         bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]", file=sys.stderr)
+        self._steps, self._seconds = 0, 0.0  # this process's chunks: per-seed env steps and their wall time
+
+    def say(self, text: str):
+        self._bar.write(text, file=sys.stderr)
+
+    def chunk(self, report: ChunkReport):
+        steps = report.program.chunk_steps
+        self._bar.update(steps)
+        post = {}
+        alive = np.asarray(report.result.alive, bool)
+        if alive.any():
+            post["return"] = f"{report.metrics.mean_return[alive, -1].mean():.1f}"
+            if report.last_eval is not None:
+                post["eval"] = f"{report.last_eval.stochastic_return[alive].mean():.1f}"
+        if report.timing is not None:
+            self._steps += steps
+            self._seconds += report.timing["chunk_s"] + report.timing["eval_s"]
+        if self._steps and self._bar.total:
+            post["eta"] = _clock(max(self._bar.total - self._bar.n, 0) * self._seconds / self._steps)
+        self._bar.set_postfix(post)
+
+    def close(self):
+        self._bar.close()
