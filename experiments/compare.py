@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from experiments import cli
+from sottac_jax.compare import check_folders, run_comparison
 from sottac_jax.methods import METHODS, PAPER_METHODS
 
 PROG = "python -m experiments.compare"
@@ -58,8 +59,6 @@ def method_configs(args: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from sottac_jax.compare import check_folders, run_comparison
-
     try:
         configs = method_configs(args)
         options = cli.run_options(args)

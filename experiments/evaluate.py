@@ -23,6 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from experiments import cli
 from experiments.cli import Parser
+from sottac_jax.evaluation import evaluate_run, load_saved
+from sottac_jax.video import FORMATS, VideoError, record
 
 PROG = "python -m experiments.evaluate"
 
@@ -43,9 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not Path(args.run, "config.json").exists():
         parser.error(f"{args.run} is not a run folder (it has no config.json)")
-    from sottac_jax.evaluation import evaluate_run, load_saved
-    from sottac_jax.video import FORMATS, VideoError, record
-
     if args.video is not None and Path(args.video).suffix not in FORMATS:
         parser.error(f"--video {args.video}: the file must end in {' or '.join(FORMATS)}")
     cli.use_compile_cache(args)

@@ -200,7 +200,7 @@ def curve(run: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def mean_band(ret: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean over seeds (axis 0) and its 95 % percentile-bootstrap band, per iteration."""
-    from scipy import stats as sps
+    from scipy import stats as sps  # heavy: imported where a band is drawn, as in sottac_jax.stats
 
     mean = ret.mean(0)
     if ret.shape[0] < 2:
@@ -213,6 +213,7 @@ def mean_band(ret: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=None):
+    # matplotlib is imported where a figure is drawn: it is heavy, and a run imports this module.
     import matplotlib
     import matplotlib.ticker
 
@@ -246,7 +247,7 @@ def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=N
 
 def plot_runtime(path: Path, result: dict):
     """Time per iteration (left) and the benchmark's split of one iteration (right)."""
-    import matplotlib
+    import matplotlib  # heavy: imported where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -1,8 +1,7 @@
 """Sweeps: a grid of hyperparameter points × seeds, checked, summarised and written.
 
-``sottac_jax.run.run_sweep`` runs the lanes (``sottac_jax.grid`` lays them
-out); this module says which grids
-are valid (``validate_grid``), what a point's row of ``sweep.csv`` holds
+``sottac_jax.run.run_sweep`` runs the lanes (``sottac_jax.grid`` lays them out);
+this module says which grids are valid (``validate_grid``), what a point's row of ``sweep.csv`` holds
 (``sweep_summary``: the final return's mean, std, median, IQM and worst seed,
 steps to threshold as ``experiments.train`` defines them, the rejected-step
 fraction) and draws ``sweep.png``.
