@@ -21,7 +21,8 @@ from sottac_jax import run_folder
 from sottac_jax.checkpoints import Checkpointer
 from sottac_jax.drivers import make_driver
 from sottac_jax.lanes import LaneMesh, pad_lanes, real_lanes
-from sottac_jax.run import grid_points, group_lane_ids, group_lanes, groups_of, load_run
+from sottac_jax.grid import grid_points, group_lane_ids, group_lanes, groups_of
+from sottac_jax.run_record import load_run
 
 EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys
 

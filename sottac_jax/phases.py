@@ -26,7 +26,7 @@ import numpy as np
 from sottac_jax import learner
 from sottac_jax.drivers import make_driver
 from sottac_jax.lanes import LaneMesh, config_lanes
-from sottac_jax.run import seed_lanes
+from sottac_jax.grid import seed_lanes
 
 
 def _median_time(fn, repeats: int) -> float:
