@@ -80,9 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {out}")
     for r in result["methods"]:
         vs = "" if r["welch_p"] is None else f", vs vanilla: P(improve) {r['probability_of_improvement']:.2f}, " \
-                                             f"Welch p {r['welch_p']:.3f}"
-        print(f"  {r['method']:>8}: final {r['final_mean']:.1f} ± {r['final_std']:.1f} over {r['seeds']} seeds, "
-              f"IQM {r['final_iqm']:.1f}{vs}")
+                                             f"Welch p {r['welch_p']:.3f} (Holm {r['welch_p_holm']:.3f})"
+        std = "" if r["final_std"] is None else f" ± {r['final_std']:.1f} (sample std)"
+        iqm = "" if r["final_iqm"] is None else f", IQM {r['final_iqm']:.1f}"
+        print(f"  {r['method']:>8}: final {r['final_mean']:.1f}{std} over {r['seeds']} seeds{iqm}{vs}")
     return 0
 
 

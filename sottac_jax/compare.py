@@ -7,10 +7,13 @@ benchmark pass (``sottac_jax.phases``, kept as ``<method>/phases.json``),
 and writes:
 
 - ``comparison.csv`` / ``comparison.md``: a row per method (final return
-  mean ± std, median, IQM with its 95 % bootstrap interval, worst seed,
+  mean ± sample std, median, IQM with its 95 % bootstrap interval where
+  the seed count gives them meaning (``stats.iqm_reason``), worst seed,
   steps to threshold, probability of improvement over vanilla and Welch's t
-  and Mann–Whitney p against it, rejected-step fraction, speed, compile and
-  wall time) and, in the markdown, every pair of methods;
+  and Mann–Whitney p against it, raw and Holm-corrected over the methods
+  tested against vanilla, rejected-step fraction, speed, compile and wall
+  time) and, in the markdown, every pair of methods (raw p and Holm's over
+  the pairs);
 - ``learning_curves.png``: the training return against env steps and
   against wall-clock seconds, mean with a 95 % bootstrap band over seeds;
 - ``runtime.png``: wall time per iteration (mean ± std over chunks) and
@@ -37,7 +40,7 @@ COLOURS = {"vanilla": "tab:blue", "npg": "tab:green", "acgn1": "tab:red", "acgn2
 BASELINE = "vanilla"
 COLUMNS = ("method", "seeds", "final_mean", "final_std", "final_median", "final_iqm", "iqm_ci_low", "iqm_ci_high",
            "final_worst", "mean_curve_steps_to_threshold", "steps_to_threshold", "probability_of_improvement",
-           "welch_t", "welch_p", "mann_whitney_p", "rejected_fraction", "env_steps_per_s", "compile_s", "wall_s",
+           "welch_t", "welch_p", "welch_p_holm", "mann_whitney_p", "mann_whitney_p_holm", "rejected_fraction", "env_steps_per_s", "compile_s", "wall_s",
            "iteration_s", "rollout_s", "critic_s", "actor_s")
 
 
@@ -101,18 +104,26 @@ def _finals(run: dict) -> np.ndarray:
 
 
 def comparison(runs: dict[str, dict], env: str) -> dict:
-    """The table's rows (``COLUMNS``) and every pair's tests."""
+    """The table's rows (``COLUMNS``) and every pair's tests.
+
+    ``final_std`` is the sample std (``ddof=1``); ``final_iqm`` and its
+    interval are ``None`` where ``iqm_note`` says why (``stats.iqm_reason``).
+    Each ``*_p_holm`` is Holm's correction over its family: the methods
+    tested against vanilla in ``methods``, every pair in ``pairs``.
+    """
     rows = []
     base = _finals(runs[BASELINE]) if BASELINE in runs else None
     for method, run in runs.items():
         x, summary, phases = _finals(run), run["summary"], run.get("phases", {})
-        low, high = stats.iqm_ci(x)
+        note = stats.iqm_reason(x.size)
+        low, high = stats.iqm_ci(x) if note is None else (None, None)
         vs = stats.pair(x, base) if base is not None and method != BASELINE else {}
         per_chunk = [t["chunk_s"] for t in run["timing"]]
         k = run["config"].iterations_per_chunk
         rows.append({
-            "method": method, "seeds": int(x.size), "final_mean": float(x.mean()), "final_std": float(x.std()),
-            "final_median": float(np.median(x)), "final_iqm": stats.iqm(x), "iqm_ci_low": low, "iqm_ci_high": high,
+            "method": method, "seeds": int(x.size), "final_mean": float(x.mean()), "final_std": stats.std(x),
+            "final_median": float(np.median(x)), "final_iqm": stats.iqm(x) if note is None else None,
+            "iqm_ci_low": low, "iqm_ci_high": high, "iqm_note": note,
             "final_worst": float(x.min()),
             "mean_curve_steps_to_threshold": summary["mean_curve_steps_to_threshold"],
             "steps_to_threshold": [s["steps_to_threshold"] for s in summary["seeds"]],
@@ -132,14 +143,20 @@ def comparison(runs: dict[str, dict], env: str) -> dict:
     names = list(runs)
     pairs = [{"a": a, "b": b, **stats.pair(_finals(runs[a]), _finals(runs[b]))}
              for i, a in enumerate(names) for b in names[i + 1:]]
+    for family in (rows, pairs):
+        for test in ("welch_p", "mann_whitney_p"):
+            for entry, adjusted in zip(family, stats.holm([e[test] for e in family])):
+                entry[f"{test}_holm"] = adjusted
     return {"env": env, "return_threshold": envs.get_spec(env).return_threshold, "methods": rows, "pairs": pairs}
 
 
 def _cell(value) -> str:
+    """A CSV cell: missing is an empty field; a per-seed list (steps to threshold) is ``a/b/c``
+    with ``never`` for a seed without one, and an empty field when no seed has one."""
     if value is None:
         return ""
     if isinstance(value, list):
-        return "/".join("" if v is None else str(v) for v in value)
+        return "" if all(v is None for v in value) else "/".join("never" if v is None else str(v) for v in value)
     return run_folder.fmt(value)
 
 
@@ -155,32 +172,42 @@ def _md(value, digits: int = 1) -> str:
     return f"{value:,.{digits}f}" if abs(value) >= 1e-3 or value == 0 else f"{value:.2e}"
 
 
+def _p(raw, adjusted) -> str:
+    """A raw p with Holm's beside it: ``0.040 (Holm 0.120)``."""
+    return "–" if raw is None else f"{_md(raw, 3)} (Holm {_md(adjusted, 3)})"
+
+
 def write_comparison(out_dir: Path, result: dict, runs: dict[str, dict]):
     rows = result["methods"]
     run_folder.write_text(out_dir / "comparison.csv",
                           run_folder.csv_text(COLUMNS, [{c: _cell(r.get(c)) for c in COLUMNS} for r in rows]))
     n = rows[0]["seeds"] if rows else 0
+    notes = sorted({r["iqm_note"] for r in rows if r["iqm_note"]})
+    iqm_text = ("IQM: the 25 %-trimmed mean, with a 95 % BCa bootstrap interval over seeds"
+                + (f"; not given here ({'; '.join(notes)})" if notes else "") + ".")
     lines = [f"# {result['env']}: {', '.join(r['method'] for r in rows)} over {n} seeds", "",
-             "Final return: fresh episodes after the budget, one value per seed. IQM: the 25 %-trimmed mean, "
-             "with a 95 % BCa bootstrap interval over seeds. Tests against vanilla: probability of improvement "
-             "P(X > Y) + ½P(X = Y), Welch's t and two-sided p, two-sided Mann–Whitney p. A p above 0.05 means "
+             "Final return: fresh episodes after the budget, one value per seed; ± is the sample standard "
+             f"deviation (ddof = 1). {iqm_text} Tests against vanilla: probability of improvement "
+             "P(X > Y) + ½P(X = Y), Welch's t and two-sided p, two-sided Mann–Whitney p; each p with Holm's "
+             "correction beside it, over the methods tested against vanilla (in the table of pairs: over every "
+             "pair). A Holm p above 0.05 means "
              f"these {n} seeds cannot separate the two: inconclusive.", "",
              "| method | final mean ± std | median | IQM [95 % CI] | worst | steps to threshold (mean curve) | "
-             "P(improve) | Welch t (p) | MW p | rejected | env-steps/s | compile s | wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "P(improve) | Welch t | Welch p | MW p | rejected | env-steps/s | compile s | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        ci = f"[{_md(r['iqm_ci_low'])}, {_md(r['iqm_ci_high'])}]" if r["iqm_ci_low"] is not None else ""
-        welch = f"{_md(r['welch_t'], 2)} ({_md(r['welch_p'], 3)})" if r["welch_t"] is not None else "–"
+        ci = f" [{_md(r['iqm_ci_low'])}, {_md(r['iqm_ci_high'])}]" if r["iqm_ci_low"] is not None else ""
         lines.append(f"| {r['method']} | {_md(r['final_mean'])} ± {_md(r['final_std'])} | {_md(r['final_median'])} | "
-                     f"{_md(r['final_iqm'])} {ci} | {_md(r['final_worst'])} | "
+                     f"{_md(r['final_iqm'])}{ci} | {_md(r['final_worst'])} | "
                      f"{_md(r['mean_curve_steps_to_threshold'])} | {_md(r['probability_of_improvement'], 2)} | "
-                     f"{welch} | {_md(r['mann_whitney_p'], 3)} | {_md(r['rejected_fraction'], 3)} | "
+                     f"{_md(r['welch_t'], 2)} | {_p(r['welch_p'], r['welch_p_holm'])} | "
+                     f"{_p(r['mann_whitney_p'], r['mann_whitney_p_holm'])} | {_md(r['rejected_fraction'], 3)} | "
                      f"{_md(r['env_steps_per_s'], 0)} | {_md(r['compile_s'])} | {_md(r['wall_s'])} |")
-    lines += ["", "Every pair (a against b):", "", "| a | b | P(a > b) | Welch t | Welch p | MW p |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", f"Every pair (a against b), Holm over the {len(result['pairs'])} pairs:", "",
+              "| a | b | P(a > b) | Welch t | Welch p | MW p |", "|---|---|---|---|---|---|"]
     for p in result["pairs"]:
         lines.append(f"| {p['a']} | {p['b']} | {_md(p['probability_of_improvement'], 2)} | {_md(p['welch_t'], 2)} | "
-                     f"{_md(p['welch_p'], 3)} | {_md(p['mann_whitney_p'], 3)} |")
+                     f"{_p(p['welch_p'], p['welch_p_holm'])} | {_p(p['mann_whitney_p'], p['mann_whitney_p_holm'])} |")
     lines += ["", "Per seed steps to threshold (periodic evaluation; – never):", ""]
     lines += [f"- {r['method']}: {_md(r['steps_to_threshold'])}" for r in rows]
     run_folder.write_text(out_dir / "comparison.md", "\n".join(lines) + "\n")

@@ -5,6 +5,11 @@ tests, of another (``y``): final returns, one per seed. With one
 environment the stratified bootstrap of rliable is the plain bootstrap over
 seeds, which ``scipy.stats.bootstrap`` does (BCa intervals, a fixed seed so
 a table is the same each time it is written).
+
+At the seed counts of a typical comparison some of these estimators say
+nothing new: ``iqm_reason`` says when, and a table prints the reason in
+place of the number. A family of tests (every pair of methods) is
+corrected with ``holm``.
 """
 
 from __future__ import annotations
@@ -23,6 +28,49 @@ def iqm(x) -> float:
     from scipy import stats
 
     return float(stats.trim_mean(np.asarray(x, float), 0.25))
+
+
+def std(x) -> float | None:
+    """The sample standard deviation (``ddof=1``, the unbiased variance's root; ``None`` below two values)."""
+    x = np.asarray(x, float)
+    return float(x.std(ddof=1)) if x.size > 1 else None
+
+
+def iqm_reason(n: int, confidence: float = CONFIDENCE) -> str | None:
+    """Why the IQM and its bootstrap interval say nothing at ``n`` seeds (``None`` where they do).
+
+    The 25 % trim removes ``n // 4`` seeds from each end: none below 4
+    seeds, so the IQM is the mean, and at 4 it keeps the middle two, the
+    median. A resample of ``n`` seeds is all one seed with chance
+    ``n**-n``; where that is at least ``(1 - confidence) / 2`` (``n <= 3``
+    at 95 %) a tail of the bootstrap holds little but the smallest or
+    largest seed, so the interval reaches them (at 3 evenly spaced seeds
+    BCa gives exactly the min and max).
+    """
+    tail = (1 - confidence) / 2
+    if n // 4 == 0:
+        edge = (f" and its bootstrap interval reaches the min and max (a resample of one seed {n} times has "
+                f"chance 1/{n**n} >= {tail:.1%})" if n > 0 and n ** -n >= tail else "")
+        return f"at {n} seeds the 25 % trim removes no seed: the IQM is the mean{edge}"
+    if n - 2 * (n // 4) == 2:
+        return f"at {n} seeds the IQM keeps the middle two: it is the median"
+    return None
+
+
+def holm(p_values) -> list[float | None]:
+    """Holm's step-down adjustment of a family of p values (``None`` entries are not tests).
+
+    With the m defined p sorted ascending, p_(1) <= ... <= p_(m), the
+    adjusted p_(i) is max_{j <= i} min(1, (m - j + 1) p_(j)); rejecting
+    where it is below alpha holds the family-wise error at alpha (Holm 1979).
+    """
+    order = sorted((p, i) for i, p in enumerate(p_values) if p is not None)
+    out: list[float | None] = [None] * len(p_values)
+    running = 0.0
+    for rank, (p, i) in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * p))
+        out[i] = running
+    return out
 
 
 def bootstrap_ci(x, statistic=np.mean, confidence: float = CONFIDENCE) -> tuple[float | None, float | None]:

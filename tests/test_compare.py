@@ -51,6 +51,63 @@ def test_bootstrap_interval_is_fixed_and_covers_the_mean():
     assert stats.bootstrap_ci([3.0]) == (None, None)
 
 
+def test_sample_std_worked_by_hand():
+    # mean 4; squared deviations 9, 1, 1, 9 sum to 20; over n - 1 = 3: sqrt(20 / 3).
+    assert stats.std([1, 3, 5, 7]) == pytest.approx(math.sqrt(20 / 3))
+    assert stats.std([2.0, 4.0]) == pytest.approx(math.sqrt(2.0))
+    assert stats.std([5.0]) is None
+
+
+def test_holm_worked_by_hand():
+    # Sorted 0.01, 0.02, 0.04 (m = 3): 3 * 0.01 = 0.03, 2 * 0.02 = 0.04, 1 * 0.04 = 0.04; given back in order.
+    assert stats.holm([0.04, 0.01, 0.02]) == pytest.approx([0.04, 0.03, 0.04])
+    # Step-down keeps the adjusted p monotone: 2 * 0.03 = 0.06 is raised by nothing, 1 * 0.05 to 0.06; capped at 1.
+    assert stats.holm([0.03, 0.05]) == pytest.approx([0.06, 0.06])
+    assert stats.holm([0.6, 0.7]) == [1.0, 1.0]
+    # An undefined test is not one of the family: m = 2 here.
+    assert stats.holm([None, 0.01, 0.3]) == [None, pytest.approx(0.02), pytest.approx(0.3)]
+
+
+@pytest.mark.parametrize("n, given", [(1, False), (2, False), (3, False), (4, False), (5, True), (8, True)])
+def test_the_iqm_is_given_only_where_it_is_not_the_mean_or_the_median(n, given):
+    x = np.arange(1.0, n + 1) ** 2  # skewed, so the mean, the median and a trimmed mean differ
+    assert (stats.iqm_reason(n) is None) == given
+    if n < 4:  # the trim removes nothing
+        assert stats.iqm(x) == pytest.approx(x.mean())
+    if n == 4:
+        assert stats.iqm(x) == pytest.approx(np.median(x)) and "median" in stats.iqm_reason(n)
+    if n == 3:  # a resample is one seed three times with chance 1/27 > 2.5 %: the interval reaches the extremes
+        low, high = stats.bootstrap_ci(x)
+        assert low == pytest.approx(x.min()) or high == pytest.approx(x.max())
+        assert stats.bootstrap_ci([10.0, 20.0, 30.0]) == pytest.approx((10.0, 30.0))
+        assert "min and max (a resample of one seed 3 times has chance 1/27 >= 2.5%)" in stats.iqm_reason(n)
+    if given:
+        assert stats.iqm(x) not in (pytest.approx(x.mean()), pytest.approx(np.median(x)))
+        low, high = stats.bootstrap_ci(x)
+        assert x.min() < low < high < x.max()
+
+
+def test_a_comparison_of_three_methods_corrects_each_family_by_holm(tmp_path):
+    finals = {"vanilla": [1.0, 2.0, 3.0, 4.0, 5.0], "npg": [4.0, 5.0, 6.0, 7.0, 8.0], "acgn2": [9.0, 10.0, 11.0, 12.0, 13.0]}
+    runs = {m: _run(f, method=m) for m, f in finals.items()}
+    result = comparison(runs, "cartpole")
+    raw = [stats.welch(finals[a], finals[b])[1] for a, b in (("vanilla", "npg"), ("vanilla", "acgn2"), ("npg", "acgn2"))]
+    assert [p["welch_p"] for p in result["pairs"]] == pytest.approx(raw)
+    assert [p["welch_p_holm"] for p in result["pairs"]] == pytest.approx(stats.holm(raw))
+    # Against vanilla the family is the two others: vanilla-acgn2 is the smaller p, times 2; vanilla-npg times 1,
+    # or the first if larger.
+    van, npg, acg = result["methods"]
+    assert acg["welch_p_holm"] == pytest.approx(min(1, 2 * raw[1]))
+    assert npg["welch_p_holm"] == pytest.approx(max(2 * raw[1], raw[0]))
+    # 5 seeds: the IQM (mean of the middle three) and its interval are given.
+    assert van["final_iqm"] == pytest.approx(3.0) and van["iqm_note"] is None
+    assert van["iqm_ci_low"] < 3.0 < van["iqm_ci_high"]
+    assert van["final_std"] == pytest.approx(math.sqrt(10 / 4))
+    write_comparison(tmp_path, result, runs)
+    md = (tmp_path / "comparison.md").read_text()
+    assert "not given here" not in md and "Holm over the 3 pairs" in md
+
+
 def test_seeds_needed_is_the_normal_power_formula():
     x, y = np.array([10.0, 12.0, 14.0]), np.array([9.0, 11.0, 13.0])  # difference 1, variances 4 + 4
     assert stats.seeds_needed(x, y) == math.ceil((1.959964 + 0.841621) ** 2 * 8 / 1.0)
@@ -74,17 +131,26 @@ def test_comparison_table_and_files(tmp_path):
     result = comparison(runs, "cartpole")
     van, acg = result["methods"]
     assert van["method"] == "vanilla" and van["welch_p"] is None and van["probability_of_improvement"] is None
-    assert acg["final_mean"] == 50.0 and acg["final_std"] == pytest.approx(np.std([40, 50, 60]))
+    assert acg["final_mean"] == 50.0 and acg["final_std"] == pytest.approx(10.0)  # sample std: sqrt(200 / 2)
     assert acg["probability_of_improvement"] == 1.0 and acg["welch_t"] == pytest.approx(30 / math.sqrt(200 / 3))
     assert acg["mann_whitney_p"] == pytest.approx(0.1) and acg["rejected_fraction"] == 0.25
     assert acg["iteration_s"] == 0.25  # a 0.5 s chunk of 2 iterations
-    assert acg["iqm_ci_low"] <= acg["final_iqm"] <= acg["iqm_ci_high"]
-    assert result["pairs"] == [{"a": "vanilla", "b": "acgn2", **stats.pair([10, 20, 30], [40, 50, 60])}]
+    # 3 seeds: the IQM would be the mean and its interval the min and max, so neither is given.
+    assert acg["final_iqm"] is None and acg["iqm_ci_low"] is None and "IQM is the mean" in acg["iqm_note"]
+    pair = stats.pair([10, 20, 30], [40, 50, 60])
+    # One pair, one test against vanilla: Holm's p is the raw p.
+    assert result["pairs"] == [{"a": "vanilla", "b": "acgn2", **pair, "welch_p_holm": pair["welch_p"],
+                                "mann_whitney_p_holm": pair["mann_whitney_p"]}]
+    assert acg["welch_p_holm"] == acg["welch_p"] and van["welch_p_holm"] is None
     write_comparison(tmp_path, result, runs)
     header = (tmp_path / "comparison.csv").read_text().splitlines()[0]
     assert header == ",".join(COLUMNS)
     md = (tmp_path / "comparison.md").read_text()
-    assert "| acgn2 | 50.0 ± 8.2 |" in md and "over 3 seeds" in md and "inconclusive" in md
+    assert "| acgn2 | 50.0 ± 10.0 |" in md and "over 3 seeds" in md and "inconclusive" in md
+    assert "sample standard deviation" in md and "not given here (at 3 seeds the 25 % trim removes no seed" in md
+    assert "| 0.100 (Holm 0.100) |" in md
+    csv_row = (tmp_path / "comparison.csv").read_text().splitlines()[2].split(",")
+    assert csv_row[COLUMNS.index("steps_to_threshold")] == "" and csv_row[COLUMNS.index("final_iqm")] == ""
     assert json.loads((tmp_path / "comparison.json").read_text())["env"] == "cartpole"
     for name in ("learning_curves.png", "runtime.png"):
         assert (tmp_path / name).stat().st_size > 10_000
