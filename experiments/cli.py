@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import math
 import sys
 import typing
 from pathlib import Path
@@ -26,10 +27,47 @@ SPECIAL = {"env", "method", "seeds", "total_steps"}
 
 
 class Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line and a pointer to ``--help``."""
+    """An ``ArgumentParser`` whose errors are one line and a pointer to ``--help``, and that takes
+    any negative number as an option's value (``join_negative_numbers``)."""
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}\n(see {self.prog} --help)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else args
+        return super().parse_known_args(join_negative_numbers(args), namespace)
+
+
+def _negative_number(token: str) -> bool:
+    if not token.startswith("-"):
+        return False
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def join_negative_numbers(argv) -> list[str]:
+    """``--damping -1e-2`` as ``--damping=-1e-2``.
+
+    argparse takes a token that starts with ``-`` for an option unless it
+    looks like ``-1`` or ``-0.5``, so ``-1e-2`` or ``-inf`` after an option
+    left it without its value ("expected one argument"). Every token that
+    ``float`` reads as a negative number and that follows an ``--option``
+    is joined to it with ``=``, argparse's own spelling of an option and
+    its value; nothing after ``--`` is touched.
+    """
+    out: list[str] = []
+    for i, token in enumerate(argv):
+        if token == "--":
+            return out + list(argv[i:])
+        last = out[-1] if out else ""
+        if _negative_number(token) and last.startswith("--") and last != "--" and "=" not in last:
+            out[-1] = f"{last}={token}"
+        else:
+            out.append(token)
+    return out
 
 
 def flag(name: str) -> str:
@@ -40,16 +78,25 @@ def _env_and_method(argv) -> tuple[str, str]:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--env", default=TrainConfig.env)
     pre.add_argument("--method", default=TrainConfig.method)
-    known, _ = pre.parse_known_args(argv)
+    known, _ = pre.parse_known_args(join_negative_numbers(argv))
     return known.env, known.method
 
 
 def build_parser(prog: str, description: str, argv=None) -> Parser:
-    """The shared flags, with the defaults of the ``--env`` / ``--method`` in ``argv``."""
+    """The shared flags, with the defaults of the ``--env`` / ``--method`` in ``argv``.
+
+    An unknown ``--env`` or ``--method`` exits 2 here, as a run would, so
+    that ``--help`` never shows defaults of something that does not exist.
+    """
     env, method = _env_and_method(sys.argv[1:] if argv is None else argv)
     try:
-        tuned = dataclasses.asdict(default_config(env, method)) if method in METHODS else None
-        envs.get_spec(env)
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+        envs.check_env(env)
+    except (ValueError, ImportError) as err:
+        Parser(prog=prog).error(str(err))
+    try:
+        tuned = dataclasses.asdict(default_config(env, method))
     except ValueError:
         tuned = None
     shown = tuned or dataclasses.asdict(TrainConfig())
@@ -260,10 +307,32 @@ def run_or_exit(prog: str, out: Path, start, again: str | None = None) -> tuple[
         return 3, None
 
 
-def note_rounding(config: TrainConfig):
-    """Say so when the budget is not a whole number of chunks (the run does whole chunks)."""
+def note_rounding(*configs: TrainConfig):
+    """Say once per distinct budget when it is not a whole number of chunks (the run does whole
+    chunks), and what the largest smaller ``--iterations-per-chunk`` that rounds less would give."""
+    if not is_writer():
+        return
+    said = set()
+    for config in configs:
+        note = rounding_note(config)
+        if note and note not in said:
+            said.add(note)
+            print(note, file=sys.stderr)
+
+
+def rounding_note(config: TrainConfig) -> str | None:
+    """The note of ``note_rounding`` for one config (``None`` when the budget is whole chunks)."""
     run = config.num_iterations * config.batch_size
-    if run != config.total_steps and is_writer():
-        per_chunk = config.batch_size * config.iterations_per_chunk
-        print(f"note: --total-steps {config.total_steps} is rounded up to {run} env steps per seed "
-              f"(whole chunks of {per_chunk}); summary.json records budget_steps", file=sys.stderr)
+    if run == config.total_steps:
+        return None
+    k = config.iterations_per_chunk
+    note = (f"note: --total-steps {config.total_steps} is rounded up to {run} env steps per seed "
+            f"(whole chunks of {config.batch_size * k}); summary.json records budget_steps")
+    # An iteration count is ceil(total / (batch k)) k, least (ceil(total / batch)) where k divides that.
+    least = math.ceil(config.total_steps / config.batch_size)
+    smaller = next((j for j in range(k - 1, 0, -1) if least % j == 0), None)
+    if smaller is not None and least * config.batch_size < run:
+        note += (f"; --iterations-per-chunk {smaller} gives {least * config.batch_size} "
+                 f"in {least // smaller} chunks (each chunk a host round trip; an evaluation every "
+                 f"{config.eval_every} chunks)")
+    return note

@@ -67,8 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path(args.out) if args.out else Path("runs") / f"compare-{env.replace(':', '_').replace('/', '_')}-{stamp}"
         check_folders(configs, out)
-        for config in configs.values():
-            cli.note_rounding(config)
+        cli.note_rounding(*configs.values())
     except ValueError as err:
         parser.error(str(err))
     cli.use_compile_cache(args)

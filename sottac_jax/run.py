@@ -507,7 +507,7 @@ def _reopen(log: _Log, saved: TrainConfig, config: TrainConfig, groups: list[_Gr
                           f"--total-steps cannot be less")
     if saved.actor_schedule != "constant":
         raise ResumeError(f"the budget of a run with actor_schedule={saved.actor_schedule} cannot change: "
-                          "its step sizes depend on the total")
+                          "its step sizes depend on the total (to extend a run, start it with --actor-schedule constant)")
     if len(groups) > 1:
         raise ResumeError("the budget of a sweep over static hyperparameters cannot change on resume")
     if log.failures():

@@ -25,3 +25,29 @@ def test_the_api_example_runs_and_solves_the_acgn2_system(capsys):
     np.testing.assert_allclose(flat(A(step)), flat(g), rtol=1e-4, atol=1e-6)
     moved = flat(scope["new_params"]) - flat(scope["params"])
     np.testing.assert_allclose(moved, 0.5 * flat(step), rtol=1e-6)
+
+
+def _commands(module: str) -> list[list[str]]:
+    """The argument lists of the README's ``python -m experiments.<module>`` lines, comments dropped."""
+    block = next(b for b in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S) if "--resume" in b)
+    prefix = f"python -m experiments.{module} "
+    return [line.split("#")[0].split()[3:] for line in block.splitlines() if line.startswith(prefix)]
+
+
+def test_the_readme_resumes_and_extends_runs_its_own_commands_made():
+    from experiments import cli
+    from experiments import train as train_cli
+
+    made = {}
+    for argv in (a for a in _commands("train") if "--help" not in a):
+        args = train_cli.build_parser(argv).parse_args(argv)
+        if args.resume is None:
+            config = cli.config_from_args(args)
+            if args.out is not None:
+                made[args.out] = config
+            continue
+        assert args.resume in made, f"--resume {args.resume}: no README command writes that folder"
+        saved = made[args.resume]
+        if args.total_steps is not None:  # an extension: only a constant schedule's budget can change
+            assert args.total_steps > saved.total_steps and saved.actor_schedule == "constant", argv
+    assert any(a.count("--total-steps") and a.count("--resume") for a in _commands("train"))
