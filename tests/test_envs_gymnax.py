@@ -53,3 +53,19 @@ def test_transition_does_not_reset():
     assert bool(out.terminated)
     np.testing.assert_array_equal(np.asarray(out.obs), np.asarray(out.final_obs))
     assert abs(float(out.obs[2])) > 0.2  # the pole has fallen: not a fresh state
+
+
+def test_an_unknown_gymnax_id_names_close_matches_or_every_id():
+    import gymnax
+    import pytest
+
+    with pytest.raises(ValueError, match=r"unknown gymnax environment 'CartPol-v1'; close matches: CartPole-v1"):
+        envs.check_env("gymnax:CartPol-v1")
+    # Nothing is close to Nope-v0: the 27-odd gymnax ids are listed, every one.
+    with pytest.raises(ValueError, match=r"unknown gymnax environment 'Nope-v0'; gymnax ids: Acrobot-v1, ") as err:
+        envs.check_env("gymnax:Nope-v0")
+    assert all(name in str(err.value) for name in gymnax.registered_envs)
+    with pytest.raises(ValueError, match=r"unknown gymnax id 'Nope-v0'; gymnax ids: Acrobot-v1, "):
+        envs.GymnaxEnv.make("Nope-v0")
+    with pytest.raises(ValueError, match=r"unknown gymnax id 'Acrobat-v1'; close matches: Acrobot-v1"):
+        envs.GymnaxEnv.make("Acrobat-v1")

@@ -12,10 +12,9 @@ environment of those libraries through the same adapters.
 
 from __future__ import annotations
 
-import difflib
 import importlib
 
-from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv
+from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
 from sottac_jax.envs.gymnax_env import GymnaxEnv
 
 # Optional dependency of each adapter module: (module, pip package).
@@ -129,8 +128,7 @@ def check_env(name: str) -> EnvSpec:
     if sep and name not in ENVS:
         known = _registered(prefix)
         if env_id not in known:
-            close = difflib.get_close_matches(env_id, known, n=5, cutoff=0.5)
-            hint = f"; close matches: {', '.join(close)}" if close else ""
+            hint = unknown_id_hint(env_id, known, f"{prefix} ids")
             raise ValueError(f"unknown {prefix} environment {env_id!r}{hint} ({len(known)} registered in {prefix})")
     return spec
 

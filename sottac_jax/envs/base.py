@@ -19,6 +19,7 @@ XLA:CPU far more than the same draws made together.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from typing import Any, Callable, NamedTuple, Protocol
 
 import chex
@@ -105,3 +106,16 @@ class EnvSpec:
     description: str = ""
     q_baseline: str = "batch_min"
     q_baseline_reason: str = "rewards of unknown sign: Q̂ shifted so the batch minimum is 0"
+
+
+LISTED = 30  # a registry of at most this many ids is listed whole when nothing is close
+
+
+def unknown_id_hint(env_id: str, known, what: str) -> str:
+    """What to say after "unknown ... ``env_id``": its close matches among ``known`` (difflib), or,
+    where none is close and ``known`` is short, every one of them (``what`` names them: "gymnax ids")."""
+    known = sorted(known)
+    close = difflib.get_close_matches(env_id, known, n=5, cutoff=0.5)
+    if close:
+        return f"; close matches: {', '.join(close)}"
+    return f"; {what}: {', '.join(known)}" if len(known) <= LISTED else ""

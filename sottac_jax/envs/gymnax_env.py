@@ -9,7 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
+from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset, unknown_id_hint
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -39,9 +39,8 @@ class GymnaxEnv:
         from gymnax.environments import spaces
 
         if env_id not in gymnax.registered_envs:
-            raise ValueError(
-                f"unknown gymnax id {env_id!r}; gymnax ids: {', '.join(sorted(gymnax.registered_envs))}"
-            )
+            hint = unknown_id_hint(env_id, gymnax.registered_envs, "gymnax ids")
+            raise ValueError(f"unknown gymnax id {env_id!r}{hint}")
         env, params = gymnax.make(env_id)
         obs_shape = env.observation_space(params).shape
         if len(obs_shape) != 1:
