@@ -71,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{cells}{lane['seed']:>8}{sam['mean']:>14.1f} ± {sam['std']:<5.1f}{gre['mean']:>14.1f} ± {gre['std']:<5.1f}")
     print(f"wrote {Path(args.run) / 'evaluation.json'}")
     if video is not None:
-        print(f"wrote {video['file']}: {video['frames']} frames, one greedy episode per seed "
+        merged = (f" ({video['drawn']} drawn, identical consecutive ones merged)"
+                  if video["drawn"] != video["frames"] else "")
+        print(f"wrote {video['file']}: {video['frames']} frames{merged}, one greedy episode per seed "
               f"({', '.join(map(str, video['episode_frames']))} frames)")
     return 0
 

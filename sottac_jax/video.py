@@ -14,11 +14,14 @@ mode. Frames come from each library's own renderer:
 
 Other envs raise ``VideoError`` saying why. The seeds' episodes follow one
 another in one file; ``.gif`` is written with Pillow, ``.mp4`` with
-imageio's ffmpeg.
+imageio's ffmpeg. A progress bar on stderr follows the episodes, and what
+``record`` reports is read back from the written file (Pillow merges
+identical consecutive frames of a gif into one shown longer).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -53,6 +56,21 @@ def _greedy(spec: LearnerSpec, saved, lane: int):
         return learner.eval_actions(spec, hp, view, obs[None], jnp.zeros_like(noise), 0)[0]
 
     return act
+
+
+@contextlib.contextmanager
+def _quiet_sdl():
+    """pygame (gymnasium's renderer) starts SDL's audio and video drivers, and on a machine with
+    neither SDL writes ALSA errors and "XDG_RUNTIME_DIR is invalid" to stderr each time. Frames
+    drawn into an ``rgb_array`` need no device: SDL's dummy drivers, where ``SDL_AUDIODRIVER`` /
+    ``SDL_VIDEODRIVER`` are not set, while the renderer runs."""
+    added = [name for name in ("SDL_AUDIODRIVER", "SDL_VIDEODRIVER") if name not in os.environ]
+    os.environ.update({name: "dummy" for name in added})
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
 
 
 def _gymnasium_frames(env, act, seed: int, max_steps: int) -> list[np.ndarray]:
@@ -130,23 +148,31 @@ def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.nd
     steps = max_steps or env.max_episode_steps
     seed = int(config.seeds[lane % len(config.seeds)])
     if isinstance(env, GymnasiumEnv):
-        return _gymnasium_frames(env, act, seed, steps)
+        with _quiet_sdl():
+            return _gymnasium_frames(env, act, seed, steps)
     if isinstance(env, GymnaxEnv) and env.env_id == "CartPole-v1":
-        return _cartpole_frames(_jax_states(env, act, seed, steps))
+        states = _jax_states(env, act, seed, steps)
+        with _quiet_sdl():
+            return _cartpole_frames(states)
     if isinstance(env, BraxEnv):
         return _brax_frames(env, _jax_states(env, act, seed, steps))
     raise VideoError(f"{config.env} cannot be rendered: only gymnasium envs, gymnax CartPole-v1 and brax envs "
                      "have a renderer here")
 
 
-def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: int = FPS):
-    """``frames`` (``[H, W, 3]`` uint8) as a ``.gif`` or ``.mp4``, written whole."""
+def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: int = FPS, progress: bool = False):
+    """``frames`` (``[H, W, 3]`` uint8) as a ``.gif`` or ``.mp4``, written whole, with a bar over the
+    frames. A gif's frames are each given Pillow's adaptive palette here, what its writer would
+    do to an RGB frame (the same bytes), so that the bar follows the slow part."""
+    from tqdm.auto import tqdm
+
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    bar = tqdm(frames, desc=f"writing {path.name}", unit="frame", disable=not progress, leave=False)
     if path.suffix == ".gif":
         from PIL import Image
 
-        images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+        images = [Image.fromarray(np.asarray(f, np.uint8)).convert("P", palette=Image.Palette.ADAPTIVE) for f in bar]
         images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     elif path.suffix == ".mp4":
         import imageio_ffmpeg
@@ -154,7 +180,7 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: int = FP
         h, w = np.asarray(frames[0]).shape[:2]
         writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, macro_block_size=1)
         writer.send(None)
-        for f in frames:
+        for f in bar:
             writer.send(np.ascontiguousarray(np.asarray(f, np.uint8)))
         writer.close()
     else:
@@ -162,14 +188,36 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: int = FP
     os.replace(tmp, path)
 
 
-def record(saved, path: str | os.PathLike, max_steps: int | None = None) -> dict:
-    """One greedy episode per seed (the first point's, in a sweep) into ``path``; what was written."""
+def frames_in(path: str | os.PathLike) -> int:
+    """How many frames the video file at ``path`` holds."""
+    path = Path(path)
+    if path.suffix == ".gif":
+        from PIL import Image
+
+        with Image.open(path) as gif:
+            return int(gif.n_frames)
+    import imageio_ffmpeg
+
+    return int(imageio_ffmpeg.count_frames_and_secs(str(path))[0])
+
+
+def record(saved, path: str | os.PathLike, max_steps: int | None = None, progress: bool = True) -> dict:
+    """One greedy episode per seed (the first point's, in a sweep) into ``path``; what was written:
+    ``frames`` the file holds (read back), ``drawn`` before a gif merged identical ones, and
+    ``episode_frames`` per seed (the reset and each step)."""
+    from tqdm.auto import tqdm
+
     if Path(path).suffix not in FORMATS:
         raise ValueError(f"video file {path} must end in {' or '.join(FORMATS)}")
+    seeds = list(saved.config.seeds)
     frames, lengths = [], []
-    for lane in range(len(saved.config.seeds)):
-        episode = episode_frames(saved, lane, max_steps)
-        lengths.append(len(episode))
-        frames += episode
-    write_video(path, frames)
-    return {"file": str(path), "frames": len(frames), "episode_frames": lengths, "seeds": list(saved.config.seeds)}
+    with tqdm(total=len(seeds), desc="video episodes", unit="episode", disable=not progress, leave=False) as bar:
+        for lane, seed in enumerate(seeds):
+            bar.set_postfix_str(f"seed {seed}")
+            episode = episode_frames(saved, lane, max_steps)
+            lengths.append(len(episode))
+            frames += episode
+            bar.update()
+    write_video(path, frames, progress=progress)
+    return {"file": str(path), "frames": frames_in(path), "drawn": len(frames), "episode_frames": lengths,
+            "seeds": seeds}

@@ -270,6 +270,8 @@ def test_evaluate_records_one_greedy_episode_per_seed(reference, tmp_path, capsy
     assert len(lengths) == 2 and all(2 <= n <= 501 for n in lengths)  # reset frame + at most 500 steps
     with Image.open(video) as gif:
         assert gif.size == (600, 400) and gif.n_frames > 1  # gymnasium's CartPole drawing
+        # What the file holds is said: identical consecutive frames are merged into one.
+        assert f"{video}: {gif.n_frames} frames" in out and gif.n_frames <= sum(lengths)
 
 
 def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_path):
