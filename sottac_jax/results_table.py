@@ -1,0 +1,224 @@
+"""The results pages' tables, made from run folders: read → rows → markdown.
+
+A run folder (``experiments.train``'s ``--out``) gives one row: its method,
+seeds, the final return of each seed (``summary.json``), its budget, the
+machine it ran on and the command that makes it again, with every field of
+its ``config.json`` that differs from today's ``sottac_jax.defaults`` named.
+A page holds the table between two comments, ``<!-- generated: COMMAND -->``
+and ``<!-- end generated -->``; ``replace_block`` rewrites only that part.
+
+Measurements without a run folder (runs too long for the machine at hand)
+are kept as a *recorded* file: JSON with the same fields per row, the
+per-seed finals copied from the page that reported them. They render
+through the same functions under a heading that says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import statistics
+from pathlib import Path
+
+from sottac_jax import stats
+
+# Below 4 seeds the 25 %-trimmed mean trims nothing (it is the mean), at 4 it
+# is the median of the middle two; a bootstrap over so few seeds has so few
+# distinct resamples that its 95 % interval reaches the extreme seeds.
+MIN_SEEDS_IQM = 5
+DEGENERATE = (f"IQM and its interval are shown from {MIN_SEEDS_IQM} seeds: below 4 the 25 %-trimmed mean "
+              "trims nothing (it is the mean), at 4 it is the median, and a bootstrap over so few seeds "
+              "reaches the extreme seeds.")
+START = re.compile(r"<!-- generated: (.*?) -->\n")
+END = "<!-- end generated -->"
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One method's measurement: a run folder or a recorded one."""
+
+    env: str
+    method: str
+    seeds: tuple[int, ...]
+    finals: tuple[float, ...]  # final return per seed, in ``seeds`` order
+    budget_steps: int  # env steps per seed
+    machine: str
+    command: str
+    not_default: tuple[str, ...] = ()  # ``field=value`` where the run's config differs from the defaults
+    reported: str = ""  # a recorded row without per-seed finals: its figures as they were reported
+    threshold: float | None = None  # the env's return threshold, where it has one
+    curve_steps: int | None = None  # where the mean over seeds of the training return first reaches it
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _config_flags(changed: dict) -> list[str]:
+    out = []
+    for name, value in changed.items():
+        if isinstance(value, bool):
+            out.append(flag(name) if value else "--no-" + flag(name)[2:])
+        elif isinstance(value, (tuple, list)):
+            out.append(" ".join([flag(name), *map(str, value)]))
+        else:
+            out.append(f"{flag(name)} {value}")
+    return out
+
+
+def read_run(out_dir) -> Row:
+    """The row of a finished ``train`` run folder (``ValueError`` for anything else)."""
+    from sottac_jax.defaults import default_config
+    from sottac_jax.run import ResumeError, load_run
+
+    out_dir = Path(out_dir)
+    try:
+        summary = json.loads((out_dir / "summary.json").read_text())
+        config, grid = load_run(out_dir)
+    except (OSError, ValueError, ResumeError) as err:
+        raise ValueError(f"{out_dir} is not a run folder with summary.json and config.json: {err}") from None
+    if grid:
+        raise ValueError(f"{out_dir} is a sweep (grid {dict(grid)}); give the folder of one train run")
+    if summary.get("status") != "complete":
+        raise ValueError(f"{out_dir}: status {summary.get('status')!r}; only a complete run has final returns")
+    by_seed = {s["seed"]: s["final_return"] for s in summary["seeds"]}
+    ours, theirs = config.to_dict(), default_config(config.env, config.method).to_dict()
+    changed = {k: ours[k] for k in ours if k not in ("env", "method", "seeds", "total_steps")
+               and _plain(ours[k]) != _plain(theirs[k])}
+    command = [f"python -m experiments.train --env {config.env} --method {config.method}"]
+    if tuple(config.seeds) != tuple(theirs["seeds"]):
+        command.append("--seeds " + " ".join(map(str, config.seeds)))
+    if config.total_steps != theirs["total_steps"]:
+        command.append(f"--total-steps {config.total_steps}")
+    prov = summary.get("provenance", {})
+    commits = "/".join(c[:7] for c in summary.get("commits", []) if c) or "?"
+    machine = f"{prov.get('cpu', summary.get('device', '?'))}, {prov.get('cpu_count', '?')} cores; code {commits}"
+    return Row(env=config.env, method=config.method, seeds=tuple(config.seeds),
+               finals=tuple(float(by_seed[s]) for s in config.seeds), budget_steps=int(summary["budget_steps"]),
+               machine=machine, command=" ".join(command + _config_flags(changed)),
+               not_default=tuple(f"{k}={_plain(v)}" for k, v in changed.items()),
+               threshold=summary.get("return_threshold"), curve_steps=summary.get("mean_curve_steps_to_threshold"))
+
+
+def _plain(value):
+    return tuple(value) if isinstance(value, list) else value
+
+
+def read_recorded(path) -> tuple[dict, list[Row]]:
+    """A recorded file: its header (``env``, ``source``, ``regenerate``) and its rows."""
+    body = json.loads(Path(path).read_text())
+    missing = {"env", "source", "regenerate", "rows"} - set(body)
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(sorted(missing))}: a recorded file has env, source, "
+                         "regenerate and rows")
+    rows = []
+    for r in body["rows"]:
+        finals = r.get("finals", [])
+        if ("reported" in r) == bool(finals) or (finals and len(r["seeds"]) != len(finals)):
+            raise ValueError(f"{path}: {r['method']} needs a final per seed ({len(r['seeds'])} seeds, "
+                             f"{len(finals)} finals) or, where none was recorded, 'reported'")
+        rows.append(Row(env=body["env"], method=r["method"], seeds=tuple(r["seeds"]),
+                        finals=tuple(float(v) for v in finals), budget_steps=int(r["budget_steps"]),
+                        machine=r["machine"], command=r["command"], not_default=tuple(r.get("not_default", ())),
+                        reported=r.get("reported", "")))
+    return {k: v for k, v in body.items() if k != "rows"}, rows
+
+
+def row_stats(row: Row) -> dict:
+    """Mean, sample std (ddof 1), median; IQM and its 95 % BCa interval from ``MIN_SEEDS_IQM`` seeds."""
+    x = list(row.finals)
+    out = {"n": len(x), "mean": statistics.fmean(x), "std": statistics.stdev(x) if len(x) > 1 else None,
+           "median": statistics.median(x), "iqm": None, "ci": None}
+    if len(x) >= MIN_SEEDS_IQM:
+        out["iqm"], out["ci"] = stats.iqm(x), stats.iqm_ci(x)
+    return out
+
+
+def decimals(rows: list[Row]) -> int:
+    """One decimal where returns are in the tens or more, two below."""
+    top = max((abs(v) for r in rows for v in r.finals), default=10.0)
+    return 1 if top >= 10 else 2
+
+
+def number(x: float, d: int) -> str:
+    return f"{x:,.{d}f}".replace("-", "−")
+
+
+def _seeds(seeds) -> str:
+    s = list(seeds)
+    if len(s) > 2 and s == list(range(s[0], s[0] + len(s))):
+        return f"{s[0]}–{s[-1]}"
+    return " ".join(map(str, s))
+
+
+def markdown(rows: list[Row]) -> str:
+    """The table of ``rows`` and the notes it needs."""
+    if not rows:
+        raise ValueError("no rows to tabulate: give at least one run folder")
+    d = decimals(rows)
+    thresholds = {r.threshold for r in rows if r.threshold is not None}
+    curve = len(thresholds) == 1 and any(r.curve_steps is not None for r in rows)
+    head = "| method | final return, mean ± std | median | IQM [95 % CI] | seeds | final per seed "
+    if curve:
+        head += f"| mean curve ≥ {thresholds.pop():g} (steps) "
+    lines = [head + "| budget (steps per seed) | machine, code | command |",
+             "|---" * (9 + curve) + "|"]
+    for row in rows:
+        reach = (f" {'never' if row.curve_steps is None else f'{row.curve_steps:,}'} |" if curve else "")
+        if not row.finals:
+            lines.append(f"| {row.method} | {row.reported} | – | – | {len(row.seeds)}: {_seeds(row.seeds)} "
+                         f"| not recorded |{reach} {row.budget_steps:,} | {row.machine} | `{row.command}` |")
+            continue
+        s = row_stats(row)
+        spread = "" if s["std"] is None else " ± " + number(s["std"], d)
+        iqm = "–" if s["iqm"] is None else f"{number(s['iqm'], d)} [{number(s['ci'][0], d)}, {number(s['ci'][1], d)}]"
+        method = row.method + (f" (not at its defaults: {', '.join(row.not_default)})" if row.not_default else "")
+        per_seed = ", ".join(number(v, d) for v in row.finals)
+        lines.append(f"| {method} | **{number(s['mean'], d)}{spread}** | {number(s['median'], d)} | {iqm} "
+                     f"| {len(row.seeds)}: {_seeds(row.seeds)} | {per_seed} |{reach} {row.budget_steps:,} "
+                     f"| {row.machine} | `{row.command}` |")
+    notes = ["Final return: fresh episodes after the budget, one value per seed; ± is the sample standard "
+             "deviation over seeds (ddof 1). IQM: the 25 %-trimmed mean, with a 95 % BCa bootstrap interval "
+             "over seeds (`sottac_jax.stats`)."]
+    if curve:
+        notes.append("Mean curve: the first step at which the mean over seeds of the training episodes' "
+                     "return reaches the threshold (`summary.json`'s `mean_curve_steps_to_threshold`), "
+                     "one number per run, without an interval.")
+    if any(0 < len(r.finals) < MIN_SEEDS_IQM for r in rows):
+        notes.append(DEGENERATE)
+    if any(not r.finals for r in rows):
+        notes.append("A row whose per-seed finals were not recorded shows its figures as reported, with the "
+                     "population std (ddof 0) that `compare` wrote then; its median and IQM are not recomputed.")
+    return "\n".join(lines) + "\n\n" + " ".join(notes) + "\n"
+
+
+def recorded_markdown(header: dict, rows: list[Row]) -> str:
+    """A recorded file's table, under the heading that says where its numbers come from."""
+    return (f"**Recorded in earlier sessions (to be regenerated by the MuJoCo-speed issue)**, no run folder "
+            f"kept: {header['source']} To regenerate: {header['regenerate']}\n\n" + markdown(rows))
+
+
+def block(command: str, body: str) -> str:
+    """``body`` between the markers, the opening one naming the command that wrote it."""
+    return f"<!-- generated: {command} -->\n{body}{END}\n"
+
+
+def replace_block(page: str, command: str, body: str) -> str:
+    """``page`` with its generated block replaced by ``body``, the rest untouched.
+
+    A page without a block gets one under its title (its first line); a page
+    with an opening marker but no end, or with two blocks, is an error.
+    """
+    starts = list(START.finditer(page))
+    if len(starts) > 1:
+        raise ValueError(f"the page has {len(starts)} '<!-- generated: ... -->' blocks; it may have one")
+    new = block(command, body)
+    if not starts:
+        title, _, rest = page.partition("\n")
+        return f"{title}\n\n{new}" + ("\n" + rest.lstrip("\n") if rest.strip() else "")
+    end = page.find(END, starts[0].end())
+    if end < 0:
+        raise ValueError(f"the page opens a generated block but has no '{END}' after it")
+    after = page[end + len(END):]
+    return page[:starts[0].start()] + new + after.removeprefix("\n")

@@ -1,0 +1,134 @@
+"""The results pages' tables: made from run folders, checked against the summary's own finals."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from experiments import results_table as command
+from sottac_jax import results_table
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "docs" / "results" / f"{env}.md" for env in ("cartpole", "lunarlander", "reacher", "humanoid")]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    """A real five-seed CartPole run, one chunk, with one hyperparameter off its default."""
+    out = tmp_path_factory.mktemp("results") / "vanilla"
+    subprocess.run([sys.executable, "-m", "experiments.train", "--env", "cartpole", "--method", "vanilla",
+                    "--seeds", "1", "2", "3", "4", "5", "--total-steps", "16384", "--actor-lr", "30",
+                    "--quiet", "--out", str(out)],
+                   cwd=ROOT, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True)
+    return out
+
+
+def table_rows(text: str) -> list[list[str]]:
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| method")]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+
+
+def num(cell: str) -> float:
+    return float(cell.replace("−", "-").replace(",", "").strip("*"))
+
+
+def test_the_table_gives_the_summarys_finals_with_the_sample_std(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    finals = np.array([s["final_return"] for s in summary["seeds"]])
+    [row] = table_rows(results_table.markdown([results_table.read_run(run_dir)]))
+    method, mean_std, median, iqm, seeds, per_seed, budget, machine, cmd = row
+    mean, std = (num(v) for v in mean_std.split(" ± "))
+    assert mean == pytest.approx(round(finals.mean(), 1)) and std == pytest.approx(round(finals.std(ddof=1), 1))
+    assert num(median) == pytest.approx(round(float(np.median(finals)), 1))
+    value, low, high = (num(v) for v in re.match(r"(\S+) \[(\S+), (\S+)\]", iqm).groups())
+    assert value == pytest.approx(round(float(sps.trim_mean(finals, 0.25)), 1)) and low <= value <= high
+    assert [num(v) for v in per_seed.split(", ")] == pytest.approx([round(v, 1) for v in finals])
+    assert seeds == "5: 1–5" and num(budget) == summary["budget_steps"] == 16384
+    assert machine.startswith(summary["provenance"]["cpu"]) and summary["commits"][0][:7] in machine
+    # The row names what is off the defaults, and its command makes the same run again.
+    assert "not at its defaults: actor_lr=30.0" in method
+    assert cmd == ("`python -m experiments.train --env cartpole --method vanilla --seeds 1 2 3 4 5 "
+                   "--total-steps 16384 --actor-lr 30.0`")
+    assert "ddof 1" in results_table.markdown([results_table.read_run(run_dir)])
+
+
+def test_below_five_seeds_the_iqm_and_interval_are_left_out_and_the_table_says_why(run_dir, tmp_path):
+    few = tmp_path / "few"
+    shutil.copytree(run_dir, few)
+    summary = json.loads((few / "summary.json").read_text())
+    config = json.loads((few / "config.json").read_text())
+    summary["seeds"], config["seeds"] = summary["seeds"][:3], config["seeds"][:3]
+    (few / "summary.json").write_text(json.dumps(summary))
+    (few / "config.json").write_text(json.dumps(config))
+    text = results_table.markdown([results_table.read_run(few)])
+    [row] = table_rows(text)
+    finals = np.array([s["final_return"] for s in summary["seeds"]])
+    assert num(row[1].split(" ± ")[1]) == pytest.approx(round(finals.std(ddof=1), 1))
+    assert row[3] == "–" and results_table.DEGENERATE in text
+
+
+def test_only_a_complete_train_run_makes_a_row(run_dir, tmp_path):
+    running = tmp_path / "running"
+    shutil.copytree(run_dir, running)
+    summary = json.loads((running / "summary.json").read_text())
+    (running / "summary.json").write_text(json.dumps({**summary, "status": "running"}))
+    with pytest.raises(ValueError, match="status 'running'"):
+        results_table.read_run(running)
+    with pytest.raises(ValueError, match="not a run folder"):
+        results_table.read_run(tmp_path / "nothing")
+
+
+def test_the_block_is_replaced_and_the_rest_of_the_page_kept():
+    page = "# Title\n\nintro\n\n<!-- generated: old -->\nold table\n<!-- end generated -->\n\nafter\n"
+    new = results_table.replace_block(page, "cmd", "new table\n")
+    assert new == "# Title\n\nintro\n\n<!-- generated: cmd -->\nnew table\n<!-- end generated -->\n\nafter\n"
+    assert results_table.replace_block(new, "cmd", "new table\n") == new
+    inserted = results_table.replace_block("# Title\n\ntext\n", "cmd", "t\n")
+    assert inserted == "# Title\n\n<!-- generated: cmd -->\nt\n<!-- end generated -->\n\ntext\n"
+    with pytest.raises(ValueError, match="no '<!-- end generated -->'"):
+        results_table.replace_block("# T\n<!-- generated: x -->\nt\n", "cmd", "t\n")
+    with pytest.raises(ValueError, match="2 '<!-- generated"):
+        results_table.replace_block(page + page, "cmd", "t\n")
+
+
+def test_the_command_writes_the_page_and_checks_it(run_dir, tmp_path, capsys):
+    page = tmp_path / "env.md"
+    page.write_text("# Env\n\nabove\n\n<!-- generated: x -->\nstale\n<!-- end generated -->\n\nbelow\n")
+    assert command.main([str(run_dir), "--out", str(page)]) == 0
+    text = page.read_text()
+    assert "stale" not in text and text.startswith("# Env\n\nabove\n\n") and text.endswith("\n\nbelow\n")
+    assert f"<!-- generated: python -m experiments.results_table {run_dir} --out {page} -->" in text
+    assert command.main([str(run_dir), "--out", str(page), "--check"]) == 0
+    page.write_text(text.replace("below", "below, edited").replace("| vanilla", "| typed by hand"))
+    assert command.main([str(run_dir), "--out", str(page), "--check"]) == 1
+    assert "not up to date" in capsys.readouterr().err
+
+
+def test_every_results_page_is_what_its_command_gives():
+    for page in PAGES:
+        marker = re.search(r"<!-- generated: python -m experiments\.results_table (.*?) -->", page.read_text())
+        assert marker, f"{page.name} has no generated table"
+        argv = shlex.split(marker.group(1))
+        old = Path.cwd()
+        os.chdir(ROOT)
+        try:
+            assert command.main(argv + ["--check"]) == 0, f"{page.name} is stale: {marker.group(0)}"
+        finally:
+            os.chdir(old)
+
+
+def test_the_committed_cartpole_runs_are_at_todays_defaults():
+    runs = sorted((ROOT / "docs" / "results" / "runs" / "cartpole").iterdir())
+    rows = [results_table.read_run(d) for d in runs]
+    assert sorted(r.method for r in rows) == ["acgn1", "acgn2", "npg", "ppo", "trpo", "vanilla"]
+    assert all(r.not_default == () and r.seeds == (42, 100, 2026, 777, 1234) for r in rows)
