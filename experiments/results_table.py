@@ -1,6 +1,6 @@
 """Write a results page's table from run folders (or a recorded file).
 
-    python -m experiments.results_table docs/results/runs/cartpole/* --out docs/results/cartpole.md
+    python -m experiments.results_table docs/results/run-records/cartpole/* --out docs/results/cartpole.md
     python -m experiments.results_table --recorded docs/results/recorded/humanoid.json --out docs/results/humanoid.md
 
 Without ``--out`` the table is printed. With it, only the page's block

@@ -83,6 +83,9 @@ def read_run(out_dir) -> Row:
     if summary.get("status") != "complete":
         raise ValueError(f"{out_dir}: status {summary.get('status')!r}; only a complete run has final returns")
     by_seed = {s["seed"]: s["final_return"] for s in summary["seeds"]}
+    missing = [s for s in config.seeds if by_seed.get(s) is None]
+    if missing:
+        raise ValueError(f"{out_dir}: summary.json has no final return for seeds {missing}")
     ours, theirs = config.to_dict(), default_config(config.env, config.method).to_dict()
     changed = {k: ours[k] for k in ours if k not in ("env", "method", "seeds", "total_steps")
                and _plain(ours[k]) != _plain(theirs[k])}

@@ -84,6 +84,10 @@ def test_only_a_complete_train_run_makes_a_row(run_dir, tmp_path):
     (running / "summary.json").write_text(json.dumps({**summary, "status": "running"}))
     with pytest.raises(ValueError, match="status 'running'"):
         results_table.read_run(running)
+    summary["seeds"][1]["final_return"] = None
+    (running / "summary.json").write_text(json.dumps({**summary, "status": "complete"}))
+    with pytest.raises(ValueError, match=r"no final return for seeds \[2\]"):
+        results_table.read_run(running)
     with pytest.raises(ValueError, match="not a run folder"):
         results_table.read_run(tmp_path / "nothing")
 
@@ -128,7 +132,7 @@ def test_every_results_page_is_what_its_command_gives():
 
 
 def test_the_committed_cartpole_runs_are_at_todays_defaults():
-    runs = sorted((ROOT / "docs" / "results" / "runs" / "cartpole").iterdir())
+    runs = sorted((ROOT / "docs" / "results" / "run-records" / "cartpole").iterdir())
     rows = [results_table.read_run(d) for d in runs]
     assert sorted(r.method for r in rows) == ["acgn1", "acgn2", "npg", "ppo", "trpo", "vanilla"]
     assert all(r.not_default == () and r.seeds == (42, 100, 2026, 777, 1234) for r in rows)
