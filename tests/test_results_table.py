@@ -33,9 +33,12 @@ def run_dir(tmp_path_factory) -> Path:
     return out
 
 
-def table_rows(text: str) -> list[list[str]]:
-    lines = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| method")]
-    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+def table_rows(text: str) -> list[dict[str, str]]:
+    """The table's rows, each cell under its column's heading."""
+    cells = lambda ln: [c.strip() for c in ln.strip().strip("|").split("|")]  # noqa: E731
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
+    head = cells(lines[0])
+    return [dict(zip(head, cells(ln), strict=True)) for ln in lines[1:]]
 
 
 def num(cell: str) -> float:
@@ -45,8 +48,11 @@ def num(cell: str) -> float:
 def test_the_table_gives_the_summarys_finals_with_the_sample_std(run_dir):
     summary = json.loads((run_dir / "summary.json").read_text())
     finals = np.array([s["final_return"] for s in summary["seeds"]])
-    [row] = table_rows(results_table.markdown([results_table.read_run(run_dir)]))
-    method, mean_std, median, iqm, seeds, per_seed, budget, machine, cmd = row
+    text = results_table.markdown([results_table.read_run(run_dir)])
+    [row] = table_rows(text)
+    method, mean_std, median, iqm, seeds, per_seed, budget, machine, cmd = (row[k] for k in (
+        "method", "final return, mean ± std", "median", "IQM [95 % CI]", "seeds", "final per seed",
+        "budget (steps per seed)", "machine, code", "command"))
     mean, std = (num(v) for v in mean_std.split(" ± "))
     assert mean == pytest.approx(round(finals.mean(), 1)) and std == pytest.approx(round(finals.std(ddof=1), 1))
     assert num(median) == pytest.approx(round(float(np.median(finals)), 1))
@@ -59,22 +65,29 @@ def test_the_table_gives_the_summarys_finals_with_the_sample_std(run_dir):
     assert "not at its defaults: actor_lr=30.0" in method
     assert cmd == ("`python -m experiments.train --env cartpole --method vanilla --seeds 1 2 3 4 5 "
                    "--total-steps 16384 --actor-lr 30.0`")
-    assert "ddof 1" in results_table.markdown([results_table.read_run(run_dir)])
+    assert "ddof 1" in text and results_table.DEGENERATE not in text
 
 
-def test_below_five_seeds_the_iqm_and_interval_are_left_out_and_the_table_says_why(run_dir, tmp_path):
-    few = tmp_path / "few"
-    shutil.copytree(run_dir, few)
-    summary = json.loads((few / "summary.json").read_text())
-    config = json.loads((few / "config.json").read_text())
+@pytest.fixture
+def few(run_dir, tmp_path) -> Path:
+    """The same run folder cut to its first three seeds."""
+    out = tmp_path / "few"
+    shutil.copytree(run_dir, out)
+    summary = json.loads((out / "summary.json").read_text())
+    config = json.loads((out / "config.json").read_text())
     summary["seeds"], config["seeds"] = summary["seeds"][:3], config["seeds"][:3]
-    (few / "summary.json").write_text(json.dumps(summary))
-    (few / "config.json").write_text(json.dumps(config))
+    (out / "summary.json").write_text(json.dumps(summary))
+    (out / "config.json").write_text(json.dumps(config))
+    return out
+
+
+def test_below_five_seeds_the_iqm_and_interval_are_left_out_and_the_table_says_why(few):
+    summary = json.loads((few / "summary.json").read_text())
     text = results_table.markdown([results_table.read_run(few)])
     [row] = table_rows(text)
     finals = np.array([s["final_return"] for s in summary["seeds"]])
-    assert num(row[1].split(" ± ")[1]) == pytest.approx(round(finals.std(ddof=1), 1))
-    assert row[3] == "–" and results_table.DEGENERATE in text
+    assert num(row["final return, mean ± std"].split(" ± ")[1]) == pytest.approx(round(finals.std(ddof=1), 1))
+    assert row["IQM [95 % CI]"] == "–" and results_table.DEGENERATE in text
 
 
 def test_only_a_complete_train_run_makes_a_row(run_dir, tmp_path):
@@ -105,7 +118,8 @@ def test_the_block_is_replaced_and_the_rest_of_the_page_kept():
         results_table.replace_block(page + page, "cmd", "t\n")
 
 
-def test_the_command_writes_the_page_and_checks_it(run_dir, tmp_path, capsys):
+def test_the_command_writes_the_page_and_checks_it(few, tmp_path, capsys):
+    run_dir = few
     page = tmp_path / "env.md"
     page.write_text("# Env\n\nabove\n\n<!-- generated: x -->\nstale\n<!-- end generated -->\n\nbelow\n")
     assert command.main([str(run_dir), "--out", str(page)]) == 0
