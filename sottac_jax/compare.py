@@ -197,8 +197,9 @@ def write_comparison(out_dir: Path, result: dict, runs: dict[str, dict]):
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ci = f" [{_md(r['iqm_ci_low'])}, {_md(r['iqm_ci_high'])}]" if r["iqm_ci_low"] is not None else ""
+        iqm = _md(r["final_iqm"]) if r["iqm_note"] is None else f"– ({r['seeds']} seeds)"
         lines.append(f"| {r['method']} | {_md(r['final_mean'])} ± {_md(r['final_std'])} | {_md(r['final_median'])} | "
-                     f"{_md(r['final_iqm'])}{ci} | {_md(r['final_worst'])} | "
+                     f"{iqm}{ci} | {_md(r['final_worst'])} | "
                      f"{_md(r['mean_curve_steps_to_threshold'])} | {_md(r['probability_of_improvement'], 2)} | "
                      f"{_md(r['welch_t'], 2)} | {_p(r['welch_p'], r['welch_p_holm'])} | "
                      f"{_p(r['mann_whitney_p'], r['mann_whitney_p_holm'])} | {_md(r['rejected_fraction'], 3)} | "

@@ -146,7 +146,7 @@ def test_comparison_table_and_files(tmp_path):
     header = (tmp_path / "comparison.csv").read_text().splitlines()[0]
     assert header == ",".join(COLUMNS)
     md = (tmp_path / "comparison.md").read_text()
-    assert "| acgn2 | 50.0 ± 10.0 |" in md and "over 3 seeds" in md and "inconclusive" in md
+    assert "| acgn2 | 50.0 ± 10.0 | 50.0 | – (3 seeds) |" in md and "over 3 seeds" in md and "inconclusive" in md
     assert "sample standard deviation" in md and "not given here (at 3 seeds the 25 % trim removes no seed" in md
     assert "| 0.100 (Holm 0.100) |" in md
     csv_row = (tmp_path / "comparison.csv").read_text().splitlines()[2].split(",")
