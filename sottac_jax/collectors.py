@@ -212,8 +212,8 @@ class HostCollector:
             return learner.eval_actions(spec, hp, view, obs, noise, num_episodes)
 
         self._eval_act_lane = eval_act
-        # Traced on first call (evaluation's per episode count, as asked for); ``compile``
-        # fills ``_compiled`` with the programs compiled for one lane layout.
+        # ``_jitted`` traces on its first call (evaluation's program is built per episode
+        # count when first asked for); ``compile`` sets ``_compiled`` for one lane layout.
         self._jitted = ActPrograms(act=mesh.jit(jax.vmap(act), (True, True, True, True)), eval_act={})
         self._compiled: ActPrograms | None = None
 
