@@ -14,7 +14,7 @@ import dataclasses
 import itertools
 
 from sottac_jax.config import TrainConfig
-from sottac_jax.drivers import LaneMesh, Lanes, seed_keys
+from sottac_jax.lanes import LaneMesh, Lanes, seed_keys
 from sottac_jax.learner import HParams, stack_hparams
 
 
