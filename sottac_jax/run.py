@@ -40,7 +40,6 @@ import jax
 import numpy as np
 
 from sottac_jax import envs, processes, run_folder, sweep
-from sottac_jax.checkpoints import Checkpointer
 from sottac_jax.chunks import ChunkResult, Program, advance, chunk_result, nonfinite
 from sottac_jax.config import TrainConfig
 from sottac_jax.drivers import LaneMesh, Lanes, make_driver, pad_lanes, real_lanes
@@ -50,7 +49,8 @@ from sottac_jax.provenance import provenance
 from sottac_jax.run_files import HP_PREFIX, metric_columns, write_run
 from sottac_jax.run_record import (Final, GroupRecord, Origin, ResumeError, RunLog, Start, load_run, now, resumed,
                                    write_config)
-from sottac_jax.sinks import ChunkReport, MetricsCsv, ProgressBar, ProgressFn, Sink, TensorBoard, lanes_said
+from sottac_jax.sinks import (Checkpoints, ChunkReport, MetricsCsv, ProgressBar, ProgressFn, Sink, TensorBoard,
+                              lanes_said)
 from sottac_jax.summaries import run_summary
 
 # summary.json keys that differ between runs of the same config on the same machine.
@@ -240,13 +240,11 @@ class _Loop:
 
     def __init__(self, plan: Plan, origin: Origin, start: Start, out_dir: Path):
         self.plan, self.origin, self.out_dir = plan, origin, out_dir
-        self.log, self.restored = start.log, start.state
-        self.start_step, self.last_step = start.step, start.step
+        self.log, self.restored, self.start_step = start.log, start.state, start.step
         self.sinks: list[Sink] = []
         self.bar: ProgressBar | None = None
         self.stop: StopRequest | None = None
-        self.checkpointer: Checkpointer | None = None
-        self.last_save = time.perf_counter()
+        self.checkpoints: Checkpoints | None = None  # opened in run(), once the folder is there
         self.program_start = time.perf_counter()  # the current program's clock, less its earlier wall time
         self.compile_s = 0.0  # this process's
 
@@ -258,7 +256,8 @@ class _Loop:
         plan, out_dir = self.plan, self.out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         write_config(out_dir, plan.config, plan.grid)
-        self.checkpointer = Checkpointer(out_dir, plan.options.keep_checkpoints)
+        self.checkpoints = Checkpoints(out_dir, plan.options.keep_checkpoints, plan.options.checkpoint_every,
+                                       self.start_step)
         self.sinks.append(MetricsCsv(out_dir / "metrics.csv", metric_columns(plan.grid), self.log.rows))
         if plan.options.tensorboard:
             self.sinks.append(TensorBoard(out_dir, plan.grid, plan.points, plan.seeds))
@@ -285,7 +284,7 @@ class _Loop:
         finally:
             for sink in self.sinks:
                 sink.close()
-            self.checkpointer.close()
+            self.checkpoints.close()
         return self.finish()
 
     def _bar(self) -> ProgressBar:
@@ -315,7 +314,7 @@ class _Loop:
             "method": self.plan.config.method,
             "chunks_done": self.log.chunks_done,
             "chunks_total": sum(grp.config.num_chunks for grp in self.plan.groups),
-            "last_checkpoint": self.last_step,
+            "last_checkpoint": self.checkpoints.last_step,
             "started": self.origin.started,
             "resumes": self.log.resumes,
             "commits": list(self.origin.commits),
@@ -327,22 +326,17 @@ class _Loop:
         ``pad_lanes``), so that a run resumes on any number of devices and processes."""
         step, plan = self.log.chunks_done, self.plan
         loop = {**self.log.to_json(), "config": plan.config.to_dict(), "grid": {k: list(v) for k, v in plan.grid.items()}}
-        state = real_lanes(processes.to_host(state), len(plan.lane_ids(self.log.current_group())))
-        if processes.is_writer():
-            self.checkpointer.save(step, state, loop)
-        self.last_save, self.last_step = time.perf_counter(), step
+        self.checkpoints.save(step, real_lanes(processes.to_host(state), len(plan.lane_ids(self.log.current_group()))),
+                              loop)
 
     def after_chunk(self, state):
         """A checkpoint when one is due or a signal came; then stop on the signal."""
-        every = self.plan.options.checkpoint_every
-        due = every > 0 and time.perf_counter() - self.last_save >= every
-        # Every process must save (an all-gather) and stop at the same chunk: process 0's clock and signals decide.
-        due, signum = (int(x) for x in processes.agree(np.asarray([due, self.stop.signum or 0], np.int32)))
+        due, signum = self.checkpoints.due(self.stop.signum)
         if due or signum:
             self.save(state)
         if signum:
             self.write_status("interrupted")
-            raise RunInterrupted(signum, self.out_dir, self.last_step)
+            raise RunInterrupted(signum, self.out_dir, self.checkpoints.last_step)
 
     def run_group(self, g: int, restored):
         """Run program ``g``'s lanes from where its record stands to the budget; its last state.
@@ -460,7 +454,7 @@ class _Loop:
             "device": str(plan.mesh.devices[0]),
             "started": self.origin.started,
             "resumes": log.resumes,
-            "last_checkpoint": self.last_step,
+            "last_checkpoint": self.checkpoints.last_step,
             "commits": list(self.origin.commits),
             "provenance": self.origin.provenance,
         }

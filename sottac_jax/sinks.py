@@ -1,21 +1,23 @@
-"""Where a chunk's result goes: ``metrics.csv``, TensorBoard, the progress bar, a progress callback.
+"""Where a chunk's result goes: ``metrics.csv``, TensorBoard, the progress bar, a progress callback, checkpoints.
 
 Each sink takes a ``ChunkReport`` after every chunk (``chunk``) and is
-closed at the end (``close``); none of them changes the run's numbers. The
-checkpoints, which need the state and may stop the run, are the loop's
-(``sottac_jax.run``).
+closed at the end (``close``); none of them changes the run's numbers.
+``Checkpoints`` takes the state instead, when the loop asks whether one is
+due (``due``): it decides with the other processes, and a signal stops the run there.
 """
 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
 from tqdm import tqdm
 
-from sottac_jax import run_folder
+from sottac_jax import processes, run_folder
+from sottac_jax.checkpoints import Checkpointer
 from sottac_jax.chunks import ChunkResult, Program
 from sottac_jax.episodes import EvalMetrics
 from sottac_jax.learner import IterationMetrics
@@ -134,3 +136,29 @@ class ProgressBar:
 
     def close(self):
         self._bar.close()
+
+
+class Checkpoints:
+    """A run's checkpoints: every ``every`` seconds of wall time (0: none but on a signal and at the
+    end), the last ``keep`` kept; only process 0 writes, every process counts the step."""
+
+    def __init__(self, out_dir: Path, keep: int, every: float, last_step: int | None):
+        self._checkpointer = Checkpointer(out_dir, keep)
+        self._every, self._last_save = every, time.perf_counter()
+        self.last_step = last_step
+
+    def due(self, signum: int | None) -> tuple[bool, int]:
+        """``(a checkpoint is due, the signal that came or 0)``, the same in every process."""
+        due = self._every > 0 and time.perf_counter() - self._last_save >= self._every
+        # Every process must save (an all-gather) and stop at the same chunk: process 0's clock and signals decide.
+        due, signum = (int(x) for x in processes.agree(np.asarray([due, signum or 0], np.int32)))
+        return bool(due), signum
+
+    def save(self, step: int, state, loop: dict):
+        """``state`` (host arrays) and the ``loop`` JSON as checkpoint ``step``."""
+        if processes.is_writer():
+            self._checkpointer.save(step, state, loop)
+        self._last_save, self.last_step = time.perf_counter(), step
+
+    def close(self):
+        self._checkpointer.close()
