@@ -19,7 +19,7 @@ iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
    semi-gradient TD(0) over the batch (or of regression on λ-returns);
 2. one call of the method's actor-step rule (``sottac_jax.methods.RULES``:
    the curvature methods' ``actor_step``, PPO's epochs) with the updated
-   critic's ``Â`` and ``Q̂`` 
+   critic's ``Â`` and ``Q̂``
    (TD(0), or GAE with ``gae_lambda > 0``), so that the critic is
    quasi-static during it (the two-timescale argument that drops ``H12``,
    paper §3.3).
