@@ -24,8 +24,8 @@ import argparse
 import statistics
 import time
 
+from sottac_jax.actors.methods import METHODS
 from sottac_jax.defaults import default_config
-from sottac_jax.methods import METHODS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,9 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")
     import jax
 
-    from sottac_jax import compile_cache, envs
-    from sottac_jax.drivers import JaxDriver
-    from sottac_jax.lanes import config_lanes
+    from sottac_jax import envs
+    from sottac_jax.runs import compile_cache
+    from sottac_jax.training.drivers import JaxDriver
+    from sottac_jax.training.lanes import config_lanes
 
     try:
         config = default_config(args.env, args.method, seeds=tuple(args.seeds)).validate()
@@ -83,7 +84,7 @@ def _pieces(driver, lanes) -> dict:
 
     import jax
 
-    from sottac_jax import collectors, learner
+    from sottac_jax.training import collectors, learner
 
     spec, env = driver.spec, driver.env
     shapes = driver.state_shapes(lanes)

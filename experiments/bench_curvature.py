@@ -39,8 +39,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sottac_jax import curvature
-from sottac_jax.policies import GaussianMLP, LinearSoftmax, Policy
+from sottac_jax.core import curvature
+from sottac_jax.core.policies import GaussianMLP, LinearSoftmax, Policy
 
 OPERATORS: dict[str, Callable] = {
     "h1": curvature.h1,

@@ -59,8 +59,8 @@ def main(argv=None) -> int:
     from sottac_jax import envs
     from sottac_jax.config import PAPER_SEEDS
     from sottac_jax.defaults import default_config
-    from sottac_jax.drivers import HostDriver
-    from sottac_jax.lanes import config_lanes
+    from sottac_jax.training.drivers import HostDriver
+    from sottac_jax.training.lanes import config_lanes
 
     seeds = tuple(PAPER_SEEDS[: args.seeds]) + tuple(range(max(0, args.seeds - len(PAPER_SEEDS))))
     config = default_config(args.env, args.method, seeds=seeds).validate()

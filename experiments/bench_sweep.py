@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
+from sottac_jax.actors.methods import METHODS
 from sottac_jax.config import PAPER_SEEDS
 from sottac_jax.defaults import default_config
-from sottac_jax.methods import METHODS
-from sottac_jax.run import run_experiment, run_sweep
+from sottac_jax.runs.run import run_experiment, run_sweep
 
 
 def _rss_mib() -> float:

@@ -2,7 +2,7 @@
 
     python -m experiments.bench_train [--env cartpole] [--method acgn2] [--total-steps N] [--repeats 3]
 
-Runs the real host loop (``sottac_jax.run.run_experiment``: chunks, metrics,
+Runs the real host loop (``sottac_jax.runs.run.run_experiment``: chunks, metrics,
 periodic evaluation, final evaluation, files) ``--repeats`` times into a
 temporary folder and prints, per repeat and as medians, the compile time and
 the steady-state env-steps/s of all seeds together (compilation excluded),
@@ -17,9 +17,9 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from sottac_jax.actors.methods import METHODS
 from sottac_jax.defaults import default_config
-from sottac_jax.methods import METHODS
-from sottac_jax.run import run_experiment
+from sottac_jax.runs.run import run_experiment
 
 
 def main(argv: list[str] | None = None) -> int:

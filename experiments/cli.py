@@ -18,11 +18,11 @@ import typing
 from pathlib import Path
 
 from sottac_jax import envs
+from sottac_jax.actors.methods import METHODS
 from sottac_jax.config import TrainConfig
 from sottac_jax.defaults import default_config
-from sottac_jax.methods import METHODS
-from sottac_jax.run import RunOptions
-from sottac_jax.run_record import config_diff, load_run
+from sottac_jax.runs.run import RunOptions
+from sottac_jax.runs.run_record import config_diff, load_run
 
 SPECIAL = {"env", "method", "seeds", "total_steps"}
 
@@ -149,7 +149,7 @@ def build_parser(prog: str, description: str, argv=None) -> Parser:
 
 
 def add_compile_cache_flag(parser: argparse.ArgumentParser):
-    from sottac_jax.compile_cache import default_dir
+    from sottac_jax.runs.compile_cache import default_dir
 
     parser.add_argument("--no-compile-cache", action="store_true",
                         help=f"compile everything afresh: do not read or write the persistent compilation cache "
@@ -186,20 +186,20 @@ def join_processes(args: argparse.Namespace):
         raise ValueError("give --distributed (the launcher says who is who) or --coordinator, --num-processes "
                          "and --process-id, not both")
     if args.distributed or explicit:
-        from sottac_jax import processes
+        from sottac_jax.training import processes
 
         processes.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
 def is_writer() -> bool:
     """Whether this process writes and reports (the only one, or process 0 of several)."""
-    from sottac_jax import processes
+    from sottac_jax.training import processes
 
     return processes.is_writer()
 
 
 def use_compile_cache(args: argparse.Namespace):
-    from sottac_jax import compile_cache
+    from sottac_jax.runs import compile_cache
 
     if args.no_compile_cache:
         compile_cache.disable()
@@ -290,8 +290,8 @@ def run_or_exit(prog: str, out: Path, start, again: str | None = None) -> tuple[
 
     ``again`` is the command that continues it (default ``prog --resume out``)."""
     again = again or f"{prog} --resume {out}"
-    from sottac_jax.interrupts import RunInterrupted
-    from sottac_jax.run import NonFiniteError
+    from sottac_jax.runs.interrupts import RunInterrupted
+    from sottac_jax.runs.run import NonFiniteError
 
     try:
         return 0, start()

@@ -8,7 +8,7 @@ method. Each method's run is a folder under ``--out`` (what ``train``
 writes); a complete one is kept when the command runs again, an unfinished
 one resumed. Writes ``comparison.csv``, ``comparison.md``,
 ``comparison.json``, ``learning_curves.png`` and ``runtime.png`` (see
-``sottac_jax.compare``). Bad input exits 2 before anything runs.
+``sottac_jax.analysis.compare``). Bad input exits 2 before anything runs.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from sottac_jax.compare import check_folders, run_comparison
-from sottac_jax.methods import METHODS, PAPER_METHODS
+from sottac_jax.actors.methods import METHODS, PAPER_METHODS
+from sottac_jax.analysis.compare import check_folders, run_comparison
 
 PROG = "python -m experiments.compare"
 

@@ -7,7 +7,7 @@ Loads the newest checkpoint of the run folder (or ``--checkpoint N``; the
 steps are the folder names under ``checkpoints/``), runs ``--episodes``
 fresh episodes per seed with the sampled and with the greedy policy, prints
 a table and writes ``evaluation.json`` into the folder. ``--video FILE``
-records one greedy episode per seed (``sottac_jax.video``; an env without a
+records one greedy episode per seed (``sottac_jax.runs.video``; an env without a
 renderer here is said so, and the evaluation still stands). Bad input exits 2.
 """
 
@@ -23,8 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from experiments import cli
 from experiments.cli import Parser
-from sottac_jax.evaluation import evaluate_run, load_saved
-from sottac_jax.video import FORMATS, VideoError, record
+from sottac_jax.runs.evaluation import evaluate_run, load_saved
+from sottac_jax.runs.video import FORMATS, VideoError, record
 
 PROG = "python -m experiments.evaluate"
 

@@ -10,7 +10,7 @@ again with the same flags, it keeps every complete run and resumes an
 unfinished one. Writes ``figure1.png`` (learning curves, one panel per
 env), ``figure2.png`` (time per iteration per method), ``claims.json`` and
 ``RESULTS.md`` (each claim of the paper with its verdict and numbers,
-``sottac_jax.claims``). Bad input exits 2 before anything runs.
+``sottac_jax.analysis.claims``). Bad input exits 2 before anything runs.
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def grid_configs(args) -> dict[str, dict]:
     """``{env: {method: TrainConfig}}``; ``ValueError`` for bad input."""
+    from sottac_jax.actors.methods import PAPER_METHODS
     from sottac_jax.config import PAPER_SEEDS
     from sottac_jax.defaults import default_config
-    from sottac_jax.methods import PAPER_METHODS
 
     unknown = [e for e in args.envs if e not in ENVS]
     if unknown:
@@ -73,7 +73,7 @@ def grid_configs(args) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sottac_jax import reproduce
+    from sottac_jax.analysis import reproduce
 
     try:
         configs = grid_configs(args)

@@ -16,7 +16,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from sottac_jax import results_table
+from sottac_jax.analysis import results_table
 
 
 def build_parser() -> argparse.ArgumentParser:

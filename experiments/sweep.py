@@ -6,7 +6,7 @@
 
 Every flag of ``experiments.train`` is accepted and fixed for all points;
 the defaults are the (env, method) defaults. The traced hyperparameters
-(``sottac_jax.learner.TRACED``) of every point and seed run as the lanes of
+(``sottac_jax.training.learner.TRACED``) of every point and seed run as the lanes of
 one ``jit(vmap(...))`` program; a grid over a static one (network widths,
 ``num_envs``, ...) runs one program per static value, in this command.
 Writes ``config.json``, ``metrics.csv`` (train's columns and one per swept
@@ -23,11 +23,10 @@ import typing
 from pathlib import Path
 
 from experiments import cli
-from sottac_jax import run
 from sottac_jax.config import TrainConfig
-from sottac_jax.sinks import compile_said, lanes_said
-from sottac_jax.sweep import sweepable, validate_grid
-
+from sottac_jax.runs import run
+from sottac_jax.runs.sinks import compile_said, lanes_said
+from sottac_jax.runs.sweep import sweepable, validate_grid
 
 PROG = "python -m experiments.sweep"
 

@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 from experiments import cli
-from sottac_jax import run
-from sottac_jax.sinks import compile_said
+from sottac_jax.runs import run
+from sottac_jax.runs.sinks import compile_said
 
 PROG = "python -m experiments.train"
 

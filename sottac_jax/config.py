@@ -28,8 +28,8 @@ import dataclasses
 import math
 from typing import Any
 
-from sottac_jax.methods import METHODS, RULES, ActorConfig
-from sottac_jax.policies import validate_policy, validate_std
+from sottac_jax.actors.methods import METHODS, RULES, ActorConfig
+from sottac_jax.core.policies import validate_policy, validate_std
 
 SCHEDULES = ("constant", "linear")
 CRITIC_TARGETS = ("td0", "lambda_return")

@@ -20,10 +20,10 @@ import tempfile
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), f"sottac-jax-test-xla-cache-{os.getuid()}"))
 
-# MuJoCo picks its OpenGL layer when imported; EGL renders without a display (sottac_jax.video).
+# MuJoCo picks its OpenGL layer when imported; EGL renders without a display (sottac_jax.runs.video).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import sottac_jax  # noqa: F401  first: sets the XLA:CPU flag before any computation (sottac_jax.xla_cpu)
+import sottac_jax  # noqa: F401, I001  isort: skip  first: sets the XLA:CPU flag before any computation (sottac_jax.xla_cpu)
 
 import jax
 import jax.flatten_util

@@ -14,7 +14,7 @@ The policy is ``LinearSoftmax(S, A, bias=False)`` on one-hot states:
 The reference matrices are dense, over ``θ`` raveled row-major (the order of
 ``jax.flatten_util.ravel_pytree({"theta": θ})``), and are built from per-pair
 Jacobians and Hessians of log π and Q, independently of
-``sottac_jax.curvature``.
+``sottac_jax.core.curvature``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sottac_jax.policies import LinearSoftmax
+from sottac_jax.core.policies import LinearSoftmax
 
 
 @dataclasses.dataclass(frozen=True)

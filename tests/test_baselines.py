@@ -23,15 +23,17 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import ravel
-from sottac_jax import critics, envs, methods, ppo, trust_region
+
+from sottac_jax import envs
+from sottac_jax.actors import methods, ppo, trust_region
+from sottac_jax.actors.methods import ActorBatch, ActorConfig, actor_step
+from sottac_jax.core import critics
+from sottac_jax.core.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP
 from sottac_jax.defaults import default_config
-from sottac_jax.drivers import JaxDriver
-from sottac_jax.lanes import LaneMesh, config_lanes
-from sottac_jax.grid import seed_lanes
-from sottac_jax.methods import ActorBatch, ActorConfig, actor_step
-from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP
+from sottac_jax.runs.grid import seed_lanes
+from sottac_jax.training.drivers import JaxDriver
+from sottac_jax.training.lanes import LaneMesh, config_lanes
 
 N = 16
 SOFTMAX = LinearSoftmax(obs_dim=3, num_actions=3)
@@ -341,7 +343,7 @@ def test_bad_configurations_say_what_is_wrong(overrides, message):
 
 
 def test_linear_policy_on_continuous_actions_is_refused():
-    from sottac_jax.learner import LearnerSpec
+    from sottac_jax.training.learner import LearnerSpec
 
     config = default_config("reacher", "npg", policy="linear")
     fake_env = dataclasses.make_dataclass("E", ["obs_dim", "action_space"])(
@@ -372,8 +374,8 @@ def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
 def _lambda_return_problem(method="trpo", **overrides):
     """A 6-step, 2-env rollout with one termination and one truncation, and a
     λ-return critic's spec and hyperparameters (γ = λ = 0.9)."""
-    from sottac_jax import learner
-    from sottac_jax.episodes import Transition
+    from sottac_jax.training import learner
+    from sottac_jax.training.episodes import Transition
 
     config = default_config("cartpole", method, critic_target="lambda_return", critic_epochs=1,
                             critic_minibatches=1, critic_hidden=(8,), gae_lambda=0.9, gamma=0.9, critic_lr=0.01,
@@ -404,7 +406,7 @@ def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_
     network regresses on ``G^λ / σ``."""
     import optax
 
-    from sottac_jax import learner
+    from sottac_jax.training import learner
 
     spec, hp, traj = _lambda_return_problem()
     obs, next_obs = np.asarray(traj.obs), np.asarray(traj.next_obs)
@@ -434,8 +436,8 @@ def test_value_norm_merges_this_batchs_returns_and_makes_the_update_invariant_to
     ×10 then give the same critic (its targets ``G^λ/σ`` are unchanged) and the same
     policy (``G^λ − σ·V`` is ×10, and TRPO standardises it); with the advantages
     taken from the unscaled network they would not be."""
-    from sottac_jax import learner
-    from sottac_jax.episodes import EpisodeStats
+    from sottac_jax.training import learner
+    from sottac_jax.training.episodes import EpisodeStats
 
     spec, hp, traj = _lambda_return_problem(value_norm=True, reward_scale=1.0)
     ep = EpisodeStats(return_sum=jnp.float32(0), length_sum=jnp.float32(0), count=jnp.int32(0))
@@ -467,8 +469,8 @@ def test_value_norm_merges_this_batchs_returns_and_makes_the_update_invariant_to
 def test_a_rules_missing_diagnostics_are_nan_and_its_state_is_carried(method):
     """PPO has no solver residual and no curvature: NaN, not 0; its Adam state is the rule's
     state in the learner's, updated by the step; the curvature methods keep none."""
-    from sottac_jax import learner
-    from sottac_jax.episodes import EpisodeStats
+    from sottac_jax.training import learner
+    from sottac_jax.training.episodes import EpisodeStats
 
     spec, hp, traj = _lambda_return_problem(method, actor_minibatches=4)
     ep = EpisodeStats(return_sum=jnp.float32(0), length_sum=jnp.float32(0), count=jnp.int32(0))

@@ -23,7 +23,7 @@ import pytest
 
 from experiments import evaluate as evaluate_cli
 from experiments import train as cli
-from sottac_jax.run import VOLATILE_SUMMARY_KEYS
+from sottac_jax.runs.run import VOLATILE_SUMMARY_KEYS
 
 ROOT = Path(__file__).resolve().parent.parent
 # 200 chunks of 2 iterations x 128 steps: long enough to stop on purpose, a second or two to run.
@@ -105,8 +105,8 @@ def test_a_brax_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _stop_and_resume(args, tmp_path / "run", ref, chunks=200)
-    from sottac_jax.evaluation import load_saved
-    from sottac_jax.video import record
+    from sottac_jax.runs.evaluation import load_saved
+    from sottac_jax.runs.video import record
 
     video = record(load_saved(tmp_path / "run"), tmp_path / "reacher.gif")  # MuJoCo's renderer, headless
     assert video["episode_frames"] == [51, 51]  # the reset and 50 steps, per seed
@@ -215,7 +215,7 @@ def test_a_larger_budget_extends_a_complete_run_exactly(tmp_path):
 def test_a_one_seed_checkpoint_holds_its_real_lane_and_extends_exactly(tmp_path):
     """A lone seed runs beside a copy of itself; the checkpoint keeps only the seed, and the
     copy restored from it runs on exactly as before."""
-    from sottac_jax.checkpoints import Checkpointer
+    from sottac_jax.runs.checkpoints import Checkpointer
 
     args = ["--quiet", "--seeds", "1"] + TINY[4:] + ["--actor-schedule", "constant"]
     long, short = tmp_path / "long", tmp_path / "short"
@@ -230,7 +230,7 @@ def test_a_one_seed_checkpoint_holds_its_real_lane_and_extends_exactly(tmp_path)
 
 
 def test_evaluate_loads_the_final_state(reference, capsys):
-    from sottac_jax.evaluation import evaluate_run
+    from sottac_jax.runs.evaluation import evaluate_run
 
     summary = _summary(reference)
     # The run's own final evaluation (its keys, its 16 episodes) from the checkpoint: the same numbers.
@@ -275,7 +275,7 @@ def test_evaluate_records_one_greedy_episode_per_seed(reference, tmp_path, capsy
 
 
 def test_checkpointer_round_trip_keeps_the_last_and_refuses_other_shapes(tmp_path):
-    from sottac_jax.checkpoints import Checkpointer, CheckpointError
+    from sottac_jax.runs.checkpoints import Checkpointer, CheckpointError
 
     state = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "contacts": np.zeros((2, 0), np.int32),
              "key": np.array([[1, 2], [3, 4]], np.uint32)}
@@ -302,10 +302,10 @@ def test_a_sweep_stopped_twice_and_resumed_is_the_uninterrupted_sweep(tmp_path, 
     """
     import itertools
 
-    from sottac_jax import provenance
     from sottac_jax.defaults import default_config
-    from sottac_jax.interrupts import RunInterrupted
-    from sottac_jax.run import RunOptions, resume, run_sweep
+    from sottac_jax.runs import provenance
+    from sottac_jax.runs.interrupts import RunInterrupted
+    from sottac_jax.runs.run import RunOptions, resume, run_sweep
 
     config = default_config("cartpole", "acgn2", seeds=(1, 2), num_envs=4, rollout_steps=32, iterations_per_chunk=2,
                             eval_episodes=2, eval_every=2, final_eval_episodes=16, total_steps=12 * 256)
@@ -354,7 +354,7 @@ class _Died(BaseException):
 @pytest.fixture(scope="module")
 def normalized_reference(tmp_path_factory) -> Path:
     from sottac_jax.defaults import default_config
-    from sottac_jax.run import run_experiment
+    from sottac_jax.runs.run import run_experiment
 
     out = tmp_path_factory.mktemp("normalized") / "run"
     run_experiment(default_config("cartpole", "acgn2", **NORMALIZED), out, progress=False)
@@ -379,8 +379,8 @@ def _progress(stop_at: int | None = None, check=None, die: bool = False):
 
 def test_a_run_with_normalized_observations_resumes_bit_for_bit(normalized_reference, tmp_path):
     from sottac_jax.defaults import default_config
-    from sottac_jax.interrupts import RunInterrupted
-    from sottac_jax.run import RunOptions, resume, run_experiment
+    from sottac_jax.runs.interrupts import RunInterrupted
+    from sottac_jax.runs.run import RunOptions, resume, run_experiment
 
     config, run = default_config("cartpole", "acgn2", **NORMALIZED), tmp_path / "run"
     assert config.normalize_obs
@@ -397,8 +397,8 @@ def test_the_streamed_metrics_hold_every_row_once_through_interrupts_and_resumes
     process ``metrics.csv`` is the uninterrupted run's first rows, each once (read while it runs,
     before the run's last rewrite of the file)."""
     from sottac_jax.defaults import default_config
-    from sottac_jax.interrupts import RunInterrupted
-    from sottac_jax.run import RunOptions, resume, run_experiment
+    from sottac_jax.runs.interrupts import RunInterrupted
+    from sottac_jax.runs.run import RunOptions, resume, run_experiment
 
     ref = (normalized_reference / "metrics.csv").read_text().splitlines(keepends=True)
     rows_per_chunk = len(NORMALIZED["seeds"]) * NORMALIZED["iterations_per_chunk"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sottac_jax import claims
+from sottac_jax.analysis import claims
 from sottac_jax.config import TrainConfig
 
 METHODS = ("vanilla", "npg", "acgn1", "acgn2")

@@ -10,7 +10,7 @@ import pytest
 
 from experiments import compare as compare_cli
 from sottac_jax import stats
-from sottac_jax.compare import COLUMNS, comparison, write_comparison
+from sottac_jax.analysis.compare import COLUMNS, comparison, write_comparison
 from sottac_jax.config import TrainConfig
 
 

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from sottac_jax import config as config_module
-from sottac_jax import envs, methods
+from sottac_jax import envs
+from sottac_jax.actors import methods
 from sottac_jax.config import GROUPS, TrainConfig
 from sottac_jax.defaults import default_config
-from sottac_jax.learner import HParams, LearnerSpec
+from sottac_jax.training.learner import HParams, LearnerSpec
 
 FIELDS = [f.name for f in dataclasses.fields(TrainConfig)]
 CARTPOLE = envs.make_env("cartpole")

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sottac_jax import critics
-from sottac_jax.critics import ValueCritic
+from sottac_jax.core import critics
+from sottac_jax.core.critics import ValueCritic
 
 GAMMA = 0.9
 

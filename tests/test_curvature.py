@@ -22,10 +22,10 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import X64_AT_START, dense_from_operator, ravel, to_float64
-from sottac_jax import curvature
-from sottac_jax.policies import GaussianMLP, LinearSoftmax
+
+from sottac_jax.core import curvature
+from sottac_jax.core.policies import GaussianMLP, LinearSoftmax
 
 N = 7
 RTOL = 1e-10

@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 
-
 # Runs in a fresh process on two CPU devices: a lane program over both, compiled
 # through ``LoweredLanes.compile``; prints how many XLA compiles and cache hits
 # that took, and whether each device's outputs are bit for bit those of the
@@ -15,7 +14,7 @@ import sys
 PROGRAM = r"""
 import json, sys
 import sottac_jax, jax, jax.numpy as jnp, numpy as np
-from sottac_jax.lanes import LaneMesh
+from sottac_jax.training.lanes import LaneMesh
 
 cache = sys.argv[1]
 if cache != "off":
@@ -78,13 +77,13 @@ def test_with_the_cache_both_devices_share_one_entry(tmp_path):
 def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes():
     """And one CPU device for an env whose programs must not run side by side (MJX's)."""
     cases = [(1, True, 1), (3, True, 1), (5, True, 2), (80, True, 2), (80, False, 1)]
-    code = ("import json, sys, sottac_jax, jax; from sottac_jax.lanes import LaneMesh; "
+    code = ("import json, sys, sottac_jax, jax; from sottac_jax.training.lanes import LaneMesh; "
             "print(json.dumps([LaneMesh.for_lanes(n, side_by_side=s).num_devices for n, s, _ in json.loads(sys.argv[1])]))")
     assert json.loads(_run(code, json.dumps(cases), env=_env(JAX_NUM_CPU_DEVICES="2"))) == [d for _, _, d in cases]
 
 
 def test_an_mjx_run_takes_one_cpu_device():
-    code = ("import sottac_jax, jax; from sottac_jax.lanes import LaneMesh; "
+    code = ("import sottac_jax, jax; from sottac_jax.training.lanes import LaneMesh; "
             "from sottac_jax.defaults import default_config; "
             "print(LaneMesh.for_config(default_config('humanoid', 'trpo', seeds=tuple(range(8)))).num_devices, "
             "LaneMesh.for_config(default_config('cartpole', 'acgn2', seeds=tuple(range(8)))).num_devices)")

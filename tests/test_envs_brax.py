@@ -211,8 +211,8 @@ def _reacher_config(**overrides):
 
 def test_train_chunk_on_reacher_is_finite():
     """One jitted training chunk through the scan driver: finite metrics, episodes counted."""
-    from sottac_jax.drivers import JaxDriver
-    from sottac_jax.lanes import LaneMesh, config_lanes
+    from sottac_jax.training.drivers import JaxDriver
+    from sottac_jax.training.lanes import LaneMesh, config_lanes
 
     config = _reacher_config(num_envs=4, rollout_steps=50, iterations_per_chunk=1, critic_epochs=2)
     driver = JaxDriver(config, make_env("reacher"), LaneMesh())
@@ -229,7 +229,7 @@ def test_train_chunk_on_reacher_is_finite():
 @pytest.mark.slow
 def test_reacher_learns(tmp_path):
     """A short run improves well beyond the initial return."""
-    from sottac_jax.run import run_experiment
+    from sottac_jax.runs.run import run_experiment
 
     config = _reacher_config(total_steps=200_000)
     summary = run_experiment(config, tmp_path / "run", progress=False)
@@ -250,7 +250,7 @@ def test_humanoid_learns(tmp_path):
     import csv
 
     from sottac_jax.defaults import default_config
-    from sottac_jax.run import run_experiment
+    from sottac_jax.runs.run import run_experiment
 
     config = default_config("humanoid", "acgn2", seeds=(42,), total_steps=131_072)
     summary = run_experiment(config, tmp_path / "run", progress=False)

@@ -8,7 +8,6 @@ mismatch. Drivers are shared per module: each new one compiles.
 
 from __future__ import annotations
 
-
 import gymnasium as gym
 import jax
 import numpy as np
@@ -17,10 +16,10 @@ import pytest
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
-from sottac_jax.drivers import HostDriver
-from sottac_jax.lanes import config_lanes
 from sottac_jax.envs.host_vector import TRAIN_STREAM, HostVectorEnv, env_seeds
-from sottac_jax.grid import seed_lanes
+from sottac_jax.runs.grid import seed_lanes
+from sottac_jax.training.drivers import HostDriver
+from sottac_jax.training.lanes import config_lanes
 
 SHORT_LIMIT = 80  # LunarLander episodes end by crashes and by this limit under a near-uniform policy
 
@@ -264,9 +263,9 @@ def test_lunarlander_learns(method):
 
 
 def test_run_experiment_end_to_end(tmp_path, monkeypatch):
-    """The host loop of ``sottac_jax.run`` drives HostDriver and writes its files."""
+    """The host loop of ``sottac_jax.runs.run`` drives HostDriver and writes its files."""
     from sottac_jax.envs.host_vector import WORKERS_ENV_VAR
-    from sottac_jax.run import run_experiment
+    from sottac_jax.runs.run import run_experiment
 
     monkeypatch.setenv(WORKERS_ENV_VAR, "0")  # no worker start-up in a unit test
 
@@ -286,8 +285,8 @@ def test_resume_restores_the_learners_and_restarts_the_envs(tmp_path, monkeypatc
     import csv
 
     from sottac_jax.envs.host_vector import WORKERS_ENV_VAR
-    from sottac_jax.evaluation import evaluate_run
-    from sottac_jax.run import resume, run_experiment
+    from sottac_jax.runs.evaluation import evaluate_run
+    from sottac_jax.runs.run import resume, run_experiment
 
     monkeypatch.setenv(WORKERS_ENV_VAR, "0")
     cfg = default_config(
@@ -313,8 +312,8 @@ def test_resume_restores_the_learners_and_restarts_the_envs(tmp_path, monkeypatc
     assert [r for r in rows["short"] if int(r["iteration"]) < 2] == before
     after = lambda name: [r["critic_loss"] for r in rows[name] if int(r["iteration"]) >= 2]  # noqa: E731
     assert after("short") != after("long")  # new episodes from the resume on
-    from sottac_jax.evaluation import load_saved
-    from sottac_jax.video import record
+    from sottac_jax.runs.evaluation import load_saved
+    from sottac_jax.runs.video import record
 
     video = record(load_saved(long), tmp_path / "cartpole.mp4")  # the gymnasium env's own rgb_array frames
     assert len(video["episode_frames"]) == 2 and (tmp_path / "cartpole.mp4").stat().st_size > 1000

@@ -2,7 +2,7 @@
 
 Random 4-state, 3-action MDPs with γ = 0.9 and a tabular softmax policy give
 closed-form ``J(θ)``; its ``jax.hessian`` is the ground truth. The operators of
-``sottac_jax.curvature`` take plain means over ``N`` samples, so feeding all
+``sottac_jax.core.curvature`` take plain means over ``N`` samples, so feeding all
 ``N = S·A`` pairs once with weights ``N·ρ(s,a)·w(s,a)`` gives exact
 expectations under the discounted occupancy.
 """
@@ -12,14 +12,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import finite_mdp
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import finite_mdp
-from sottac_jax import curvature
-from sottac_jax.policies import LinearSoftmax
+from sottac_jax.core import curvature
+from sottac_jax.core.policies import LinearSoftmax
 
 SEEDS = (0, 1, 2)
 RTOL = 1e-10
@@ -134,7 +134,7 @@ def test_h2_indefinite_when_rewards_change_sign(x64):
     assert eigs.max() > 1e-6 and eigs.min() < -1e-6
 
 
-# --- sottac_jax.curvature fed every (s, a) with exact weights -----------------
+# --- sottac_jax.core.curvature fed every (s, a) with exact weights -----------------
 
 
 def _batch(mdp, exact, which):

@@ -22,10 +22,11 @@ import numpy as np
 import optax
 import pytest
 
-from sottac_jax import critics, methods
+from sottac_jax.actors import methods
+from sottac_jax.core import critics
+from sottac_jax.core.policies import LinearSoftmax
 from sottac_jax.defaults import default_config
 from sottac_jax.envs.base import ActionSpace, EnvStep
-from sottac_jax.policies import LinearSoftmax
 
 GAMMA = 0.9
 T, N = 12, 6
@@ -127,13 +128,13 @@ class _State:
 
 
 def _learner(config, env):
-    from sottac_jax.learner import HParams, LearnerSpec
+    from sottac_jax.training.learner import HParams, LearnerSpec
 
     return _Lane(LearnerSpec.from_config(config, env), HParams.from_config(config), env)
 
 
 def _init(lane, seed=0):
-    from sottac_jax import collectors, learner
+    from sottac_jax.training import collectors, learner
 
     key = jax.random.PRNGKey(seed)
     return _State(learner.init(lane.spec, lane.hp, key),
@@ -142,7 +143,7 @@ def _init(lane, seed=0):
 
 def _rollout(lane, state, seed=1):
     """``(traj [T, N, ...], EpisodeStats, env carry after)``."""
-    from sottac_jax import collectors
+    from sottac_jax.training import collectors
 
     carry, traj, ep = collectors.scan_rollout(lane.spec, lane.hp, lane.env, state.learner, state.env,
                                               jax.random.PRNGKey(seed))
@@ -150,14 +151,14 @@ def _rollout(lane, state, seed=1):
 
 
 def _update(lane, state, traj, ep):
-    from sottac_jax import learner
+    from sottac_jax.training import learner
 
     new, metrics = learner.update(lane.spec, lane.hp, state.learner, traj, ep)
     return state.replace(learner=new), metrics
 
 
 def _evaluate(lane, state, episodes):
-    from sottac_jax import collectors
+    from sottac_jax.training import collectors
 
     return collectors.scan_evaluate(lane.spec, lane.hp, lane.env, state.learner, episodes)
 
@@ -171,7 +172,7 @@ def _critic_params(state):
 
 
 def _set_obs_stats(state, mean, var, count):
-    from sottac_jax.learner import RunningStats
+    from sottac_jax.training.learner import RunningStats
 
     stats = RunningStats(jnp.asarray(mean, jnp.float32), jnp.asarray(var, jnp.float32), jnp.asarray(count, jnp.float32))
     return state.replace(learner=state.learner.replace(obs_stats=stats))
@@ -411,7 +412,7 @@ def _table():
 
 
 def _summarize(rows, final_sampled, final_greedy, threshold):
-    from sottac_jax.summaries import run_summary
+    from sottac_jax.runs.summaries import run_summary
 
     final = {(0, 42): (final_sampled[0], final_greedy[0]), (0, 7): (final_sampled[1], final_greedy[1])}
     return run_summary(_config(seeds=(42, 7)), [42, 7], rows, final, {}, threshold, {})

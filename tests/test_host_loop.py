@@ -11,13 +11,13 @@ import json
 import numpy as np
 import pytest
 
-from sottac_jax.chunks import Program, advance, chunk_result, nonfinite
 from sottac_jax.config import TrainConfig
-from sottac_jax.episodes import EvalMetrics
-from sottac_jax.learner import IterationMetrics
-from sottac_jax.run_record import Failure, Final, GroupRecord, RunLog, config_diff, config_from_dict, tuples
-from sottac_jax.sinks import compile_said, lanes_said
-from sottac_jax.summaries import mean_curve_steps_to_threshold, per_seed_curves
+from sottac_jax.runs.chunks import Program, advance, chunk_result, nonfinite
+from sottac_jax.runs.run_record import Failure, Final, GroupRecord, RunLog, config_diff, config_from_dict, tuples
+from sottac_jax.runs.sinks import compile_said, lanes_said
+from sottac_jax.runs.summaries import mean_curve_steps_to_threshold, per_seed_curves
+from sottac_jax.training.episodes import EvalMetrics
+from sottac_jax.training.learner import IterationMetrics
 
 K = 4  # iterations per chunk
 

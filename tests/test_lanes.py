@@ -20,10 +20,10 @@ import pytest
 from sottac_jax import xla_cpu
 from sottac_jax.defaults import default_config
 from sottac_jax.envs import make_env
-from sottac_jax import learner
-from sottac_jax.lanes import seed_keys
-from sottac_jax.episodes import EpisodeStats, Transition
-from sottac_jax.learner import HParams, LearnerSpec
+from sottac_jax.training import learner
+from sottac_jax.training.episodes import EpisodeStats, Transition
+from sottac_jax.training.lanes import seed_keys
+from sottac_jax.training.learner import HParams, LearnerSpec
 
 SEEDS = (42, 100, 2026, 777, 1234)
 
@@ -100,7 +100,7 @@ def test_update_lanes_match_across_widths():
 
 
 def _seed_rows(config, seeds, out, seed=42):
-    from sottac_jax.run import run_experiment
+    from sottac_jax.runs.run import run_experiment
 
     run_experiment(dataclasses.replace(config, seeds=tuple(seeds)), out, progress=False)
     with open(out / "metrics.csv") as f:

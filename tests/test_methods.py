@@ -22,11 +22,11 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import ravel
-from sottac_jax import methods
-from sottac_jax.methods import ActorBatch, ActorConfig, actor_step
-from sottac_jax.policies import LinearSoftmax
+
+from sottac_jax.actors import methods
+from sottac_jax.actors.methods import ActorBatch, ActorConfig, actor_step
+from sottac_jax.core.policies import LinearSoftmax
 
 N = 8
 POLICY = LinearSoftmax(obs_dim=3, num_actions=3)

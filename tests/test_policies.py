@@ -10,10 +10,10 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import to_float64
 from jax.scipy.stats import norm
 
-from conftest import to_float64
-from sottac_jax.policies import GaussianMLP, LinearSoftmax
+from sottac_jax.core.policies import GaussianMLP, LinearSoftmax
 
 pytestmark = pytest.mark.usefixtures("x64")
 

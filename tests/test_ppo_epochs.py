@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sottac_jax import ppo
-from sottac_jax.methods import ActorBatch
-from sottac_jax.policies import LinearSoftmax
+from sottac_jax.actors import ppo
+from sottac_jax.actors.methods import ActorBatch
+from sottac_jax.core.policies import LinearSoftmax
 
 POLICY = LinearSoftmax(obs_dim=3, num_actions=3)
 N, CLIP, LR, ENTROPY = 32, 0.2, 0.1, 0.01

@@ -13,7 +13,7 @@ import pytest
 
 from experiments import train as train_cli
 from sottac_jax.defaults import default_config
-from sottac_jax.run import resume, run_sweep
+from sottac_jax.runs.run import resume, run_sweep
 
 TINY = dict(num_envs=4, rollout_steps=32, iterations_per_chunk=2, eval_episodes=4, final_eval_episodes=16,
             critic_hidden=(16, 16), eval_every=2, actor_schedule="constant")

@@ -3,8 +3,8 @@
 import pytest
 
 from sottac_jax import envs
+from sottac_jax.actors.methods import Q_BASELINES
 from sottac_jax.defaults import default_config
-from sottac_jax.methods import Q_BASELINES
 
 
 @pytest.mark.parametrize("name", sorted(envs.ENVS))

@@ -16,7 +16,7 @@ import pytest
 from scipy import stats as sps
 
 from experiments import results_table as command
-from sottac_jax import results_table
+from sottac_jax.analysis import results_table
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "docs" / "results" / f"{env}.md" for env in ("cartpole", "lunarlander", "reacher", "humanoid")]

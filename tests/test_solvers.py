@@ -14,9 +14,9 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import ravel
-from sottac_jax import solvers
+
+from sottac_jax.core import solvers
 
 DIM = 7
 

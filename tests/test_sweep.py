@@ -14,7 +14,7 @@ import pytest
 
 from experiments import sweep as sweep_cli
 from sottac_jax.defaults import default_config
-from sottac_jax.run import run_experiment, run_sweep
+from sottac_jax.runs.run import run_experiment, run_sweep
 
 TINY = dict(num_envs=4, rollout_steps=32, iterations_per_chunk=2, total_steps=4 * 32 * 2 * 3, eval_episodes=4,
             final_eval_episodes=16, critic_hidden=(16, 16), eval_every=2)
@@ -143,7 +143,7 @@ BAD_GRIDS = [
 def test_a_grid_may_make_the_base_valid():
     """``--line-search`` needs ``max_kl > 0``; a grid over ``max_kl`` supplies it."""
     from sottac_jax.defaults import default_config
-    from sottac_jax.sweep import validate_grid
+    from sottac_jax.runs.sweep import validate_grid
 
     base = default_config("cartpole", "acgn1", line_search=True)
     assert validate_grid(base, {"max_kl": (0.01, 0.1)}) == {"max_kl": (0.01, 0.1)}
@@ -165,7 +165,7 @@ ON_DEVICES = r"""
 import sys, json
 import sottac_jax, jax
 from sottac_jax.defaults import default_config
-from sottac_jax.run import run_sweep
+from sottac_jax.runs.run import run_sweep
 devices, env, seeds, grid, kw = json.loads(sys.argv[2])
 assert jax.device_count() == devices, jax.devices()
 kw["critic_hidden"] = tuple(kw["critic_hidden"])

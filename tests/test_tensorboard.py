@@ -8,8 +8,8 @@ import struct
 import pytest
 
 from experiments import train as cli
-from sottac_jax.run_files import METRIC_COLUMNS
-from sottac_jax.tensorboard import AXES, TAGS
+from sottac_jax.runs.run_files import METRIC_COLUMNS
+from sottac_jax.runs.tensorboard import AXES, TAGS
 
 
 def _events(folder):

@@ -15,12 +15,12 @@ import pytest
 from experiments import train as cli
 from sottac_jax import envs
 from sottac_jax.defaults import default_config
-from sottac_jax import collectors, learner
-from sottac_jax.drivers import JaxDriver
-from sottac_jax.lanes import LaneMesh, config_lanes
-from sottac_jax.learner import HParams, LearnerSpec
-from sottac_jax.grid import seed_lanes
-from sottac_jax.run import NonFiniteError, run_experiment
+from sottac_jax.runs.grid import seed_lanes
+from sottac_jax.runs.run import NonFiniteError, run_experiment
+from sottac_jax.training import collectors, learner
+from sottac_jax.training.drivers import JaxDriver
+from sottac_jax.training.lanes import LaneMesh, config_lanes
+from sottac_jax.training.learner import HParams, LearnerSpec
 
 TINY = dict(
     num_envs=4,

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sottac_jax import trust_region
-from sottac_jax.methods import ActorBatch, ActorConfig, actor_step
-from sottac_jax.policies import LinearSoftmax
+from sottac_jax.actors import trust_region
+from sottac_jax.actors.methods import ActorBatch, ActorConfig, actor_step
+from sottac_jax.core.policies import LinearSoftmax
 
 POLICY = LinearSoftmax(obs_dim=3, num_actions=3)
 GAMMA, LATE, FLIP = 0.9, 40, 10.0

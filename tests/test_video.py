@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from sottac_jax import video
+from sottac_jax.runs import video
 
 
 def _frames():

@@ -24,7 +24,6 @@ import jax.numpy as jnp
 
 from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
 
-
 # Known start-up noise of our dependencies, not ours to show on every run: MJX's
 # optional Warp backend printing that it is not installed, and brax's notice
 # that its own pipelines are unmaintained (we use its MJX backend).

@@ -4,7 +4,7 @@ A ``GymnasiumEnv`` is a picklable description of a gymnasium id (what the
 trainer needs to build its policy and critic: ``obs_dim``, ``action_space``,
 ``max_episode_steps``) plus the constructors of the real environments. It is
 not a ``JaxEnv``: the environments step in Python (Box2D for LunarLander),
-batched by ``sottac_jax.collectors.HostCollector``, and only the update is jitted.
+batched by ``sottac_jax.training.collectors.HostCollector``, and only the update is jitted.
 
 gymnasium 1.x facts this relies on (checked against 1.3.0):
 

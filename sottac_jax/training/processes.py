@@ -11,7 +11,7 @@ became non-finite, the last chunk); the two decisions that depend on one
 process's clock or signals, a checkpoint due and a stop requested, are
 process 0's, broadcast (``agree``). Process 0 writes the run folder; the
 others write only a private temporary copy, removed at the end
-(``sottac_jax.run``).
+(``sottac_jax.runs.run``).
 
 On CPUs the processes talk through gloo (JAX's CPU collectives), so a
 cluster of CPU hosts, or several processes on one machine, works too.

@@ -14,8 +14,8 @@ import dataclasses
 import itertools
 
 from sottac_jax.config import TrainConfig
-from sottac_jax.lanes import LaneMesh, Lanes, seed_keys
-from sottac_jax.learner import HParams, stack_hparams
+from sottac_jax.training.lanes import LaneMesh, Lanes, seed_keys
+from sottac_jax.training.learner import HParams, stack_hparams
 
 
 def seed_lanes(seeds) -> list[int]:

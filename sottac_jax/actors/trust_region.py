@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sottac_jax.curvature import batched_log_prob
+from sottac_jax.core.curvature import batched_log_prob
 
 Params = Any
 

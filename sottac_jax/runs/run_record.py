@@ -17,10 +17,10 @@ import os
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
-from sottac_jax import run_folder
-from sottac_jax.checkpoints import Checkpointer, CheckpointError
 from sottac_jax.config import TrainConfig
-from sottac_jax.run_files import EVAL_COLUMNS
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.checkpoints import Checkpointer, CheckpointError
+from sottac_jax.runs.run_files import EVAL_COLUMNS
 
 LOOP_VERSION = 1
 

@@ -70,7 +70,7 @@ def _config_flags(changed: dict) -> list[str]:
 def read_run(out_dir) -> Row:
     """The row of a finished ``train`` run folder (``ValueError`` for anything else)."""
     from sottac_jax.defaults import default_config
-    from sottac_jax.run import ResumeError, load_run
+    from sottac_jax.runs.run import ResumeError, load_run
 
     out_dir = Path(out_dir)
     try:

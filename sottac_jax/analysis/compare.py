@@ -3,7 +3,7 @@
 ``run_comparison(configs, out_dir)`` trains each method's config (one run
 folder per method under ``out_dir``, as ``train`` writes it; a complete one
 is kept, an unfinished one resumed), times one iteration's phases with a
-benchmark pass (``sottac_jax.phases``, kept as ``<method>/phases.json``),
+benchmark pass (``sottac_jax.analysis.phases``, kept as ``<method>/phases.json``),
 and writes:
 
 - ``comparison.csv`` / ``comparison.md``: a row per method (final return
@@ -30,12 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sottac_jax import envs, run_folder, stats
+from sottac_jax import envs, stats
+from sottac_jax.analysis.phases import phase_seconds
 from sottac_jax.config import TrainConfig
-from sottac_jax.phases import phase_seconds
-from sottac_jax.run import RunOptions, resume, run_experiment
-from sottac_jax.run_record import config_diff, load_run
-from sottac_jax.summaries import per_seed_curves
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.run import RunOptions, resume, run_experiment
+from sottac_jax.runs.run_record import config_diff, load_run
+from sottac_jax.runs.summaries import per_seed_curves
 
 # The paper's colours (its Figure 1).
 COLOURS = {"vanilla": "tab:blue", "npg": "tab:green", "acgn1": "tab:red", "acgn2": "tab:orange",

@@ -1,7 +1,7 @@
 """The interface every actor-step rule shares, in optax's style.
 
 A rule is an ``ActorRule(init, step, uses_key)``, built for a learner's
-static spec and its policy (``sottac_jax.methods.RULES`` names them):
+static spec and its policy (``sottac_jax.actors.methods.RULES`` names them):
 
     state = rule.init(params)
     params, state, diagnostics = rule.step(state, params, batch, key, hparams)

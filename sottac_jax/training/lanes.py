@@ -5,7 +5,7 @@ key (``Lanes``, ``config_lanes``). A lane program (``LaneProgram``) runs a
 lane-vmapped function with its lane axis laid over a one-dimensional device
 mesh (``LaneMesh``); the lanes are padded to the mesh's width with copies of
 the first (``pad_lanes``) and the padding is dropped from what is kept
-(``real_lanes``). The drivers (``sottac_jax.drivers``) build their programs
+(``real_lanes``). The drivers (``sottac_jax.training.drivers``) build their programs
 on it.
 """
 
@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from sottac_jax import device_copies, envs, processes
-from sottac_jax.learner import HParams, stack_hparams
+from sottac_jax import envs
+from sottac_jax.training import device_copies, processes
+from sottac_jax.training.learner import HParams, stack_hparams
 
 LANE_AXIS = "lanes"
 

@@ -17,12 +17,12 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from sottac_jax import run_folder
-from sottac_jax.checkpoints import Checkpointer
-from sottac_jax.drivers import make_driver
-from sottac_jax.lanes import LaneMesh, pad_lanes, real_lanes
-from sottac_jax.grid import grid_points, group_lane_ids, group_lanes, groups_of
-from sottac_jax.run_record import load_run
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.checkpoints import Checkpointer
+from sottac_jax.runs.grid import grid_points, group_lane_ids, group_lanes, groups_of
+from sottac_jax.runs.run_record import load_run
+from sottac_jax.training.drivers import make_driver
+from sottac_jax.training.lanes import LaneMesh, pad_lanes, real_lanes
 
 EVALUATE_STREAM = 0x45564C  # "EVL": apart from the run's own evaluation keys
 

@@ -1,6 +1,6 @@
 """Sweeps: a grid of hyperparameter points × seeds, checked, summarised and written.
 
-``sottac_jax.run.run_sweep`` runs the lanes (``sottac_jax.grid`` lays them out);
+``sottac_jax.runs.run.run_sweep`` runs the lanes (``sottac_jax.runs.grid`` lays them out);
 this module says which grids are valid (``validate_grid``), what a point's row of ``sweep.csv`` holds
 (``sweep_summary``: the final return's mean, std, median, IQM and worst seed,
 steps to threshold as ``experiments.train`` defines them, the rejected-step
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sottac_jax import run_folder
 from sottac_jax.config import TrainConfig
-from sottac_jax.run_files import HP_PREFIX, write_metrics, write_timing
-from sottac_jax.summaries import final_stats, mean_curve_steps_to_threshold, summarize_seeds
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.run_files import HP_PREFIX, write_metrics, write_timing
+from sottac_jax.runs.summaries import final_stats, mean_curve_steps_to_threshold, summarize_seeds
 
 # What a grid may not sweep: a sweep is on one environment over one set of seeds (a grid over
 # ``method`` is one program per method, like any static field's).

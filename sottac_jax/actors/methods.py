@@ -25,10 +25,10 @@ model's maximiser with the curvature dropped) and ``rejected`` is set.
 
 The step rule is orthogonal to the direction: the paper's fixed step
 ``θ + αΔ``, or (``max_kl > 0``) the trust-region step of
-``sottac_jax.trust_region``, ``Δ`` scaled so that ``½ΔᵀFΔ = δ``, optionally
+``sottac_jax.actors.trust_region``, ``Δ`` scaled so that ``½ΔᵀFΔ = δ``, optionally
 with TRPO's backtracking line search. ``trpo`` is NPG's direction with both.
 
-Every rule, these and ``ppo`` (``sottac_jax.ppo``), is an
+Every rule, these and ``ppo`` (``sottac_jax.actors.ppo``), is an
 ``actor_rule.ActorRule`` (``init`` / ``step``), and ``RULES`` is the registry
 the learner finds it in: adding a method is its module, one entry here and
 its defaults (``sottac_jax.defaults``). The five above are one rule,
@@ -44,8 +44,9 @@ import chex
 import jax.numpy as jnp
 import optax
 
-from sottac_jax import curvature, ppo, solvers, trust_region
-from sottac_jax.actor_rule import ActorBatch, ActorRule, no_state, standardize
+from sottac_jax.actors import ppo, trust_region
+from sottac_jax.actors.actor_rule import ActorBatch, ActorRule, no_state, standardize
+from sottac_jax.core import curvature, solvers
 
 Params = Any
 

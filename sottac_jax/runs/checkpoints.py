@@ -6,7 +6,7 @@ real lane's learner, env states, keys, hyperparameters; not the padding
 lanes, so that a run resumes on any number of devices) as numpy arrays
 named by their position in the flattened tree, and ``loop``, the host loop's own
 state as JSON (chunks done, metrics rows so far, finals, lanes alive; see
-``sottac_jax.run``). The step is the number of chunks the run has finished,
+``sottac_jax.runs.run``). The step is the number of chunks the run has finished,
 counted over all its programs.
 
 Orbax writes a step into a temporary folder and renames it into place once
@@ -53,7 +53,7 @@ class Checkpointer:
             raise ValueError(f"keep must be >= 1, got {keep}")
         self.directory = Path(run_dir).absolute() / FOLDER
         self._ocp = ocp
-        # Under several processes each writes its own folder (sottac_jax.processes), alone.
+        # Under several processes each writes its own folder (sottac_jax.training.processes), alone.
         me = jax.process_index()
         multi = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True,

@@ -3,7 +3,7 @@
 ``metrics.csv`` has a row per seed per iteration (``METRIC_COLUMNS``; a
 sweep adds a column per swept name, ``HP_PREFIX`` + name); the evaluation
 after a chunk goes on the chunk's last row. The writing itself, whole or
-appended, is ``sottac_jax.run_folder``'s.
+appended, is ``sottac_jax.runs.run_folder``'s.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sottac_jax import run_folder
 from sottac_jax.config import TrainConfig
-from sottac_jax.episodes import EvalMetrics
-from sottac_jax.learner import IterationMetrics
-from sottac_jax.summaries import per_seed_curves
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.summaries import per_seed_curves
+from sottac_jax.training.episodes import EvalMetrics
+from sottac_jax.training.learner import IterationMetrics
 
 # The metrics.csv columns, from the metrics types (``finite`` is a check, not a column).
 EVAL_COLUMNS = {"stochastic_return": "eval_return", "greedy_return": "eval_greedy_return"}

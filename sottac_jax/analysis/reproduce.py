@@ -5,7 +5,7 @@ environment of ``configs[env][method]`` under ``out_dir/<env>`` (complete
 runs kept, an unfinished one resumed), then writes ``figure1.png`` (the
 paper's Figure 1: training return against env steps, per env),
 ``figure2.png`` (its Figure 2: wall time per iteration, per env),
-``claims.json`` and ``RESULTS.md`` (``sottac_jax.claims``).
+``claims.json`` and ``RESULTS.md`` (``sottac_jax.analysis.claims``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from pathlib import Path
 
 import jax
 
-from sottac_jax import claims, compare, run_folder
+from sottac_jax.analysis import claims, compare
+from sottac_jax.runs import run_folder
 
 
 def check(configs: dict[str, dict], out_dir: Path):
@@ -27,8 +28,8 @@ def check(configs: dict[str, dict], out_dir: Path):
 
 def policy_dim(config) -> int:
     """The number of policy parameters of ``config`` (one seed)."""
-    from sottac_jax.drivers import make_driver
-    from sottac_jax.lanes import config_lanes
+    from sottac_jax.training.drivers import make_driver
+    from sottac_jax.training.lanes import config_lanes
 
     driver = make_driver(config)
     try:

@@ -3,7 +3,7 @@
 Two collectors, one contract: a rollout gives ``Transition [T, N, ...]`` and
 ``EpisodeStats`` (the episodes that ended in it), an evaluation gives
 ``EvalMetrics`` over fresh episodes, sampled and greedy. The bookkeeping is
-``sottac_jax.episodes``'s, the actions are ``learner.act`` /
+``sottac_jax.training.episodes``'s, the actions are ``learner.act`` /
 ``learner.eval_actions`` (observation normalisation included); a collector
 only steps environments.
 
@@ -25,13 +25,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sottac_jax import learner
 from sottac_jax.envs.base import auto_reset
 from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, HostVectorEnv, default_num_workers, env_seeds
-from sottac_jax.episodes import EpisodeCarry, EpisodeStats, EvalMetrics, Transition, count_eval_step, count_step, \
-    eval_result
-from sottac_jax.lanes import LaneMesh, LaneProgram
-from sottac_jax.learner import HParams, LearnerSpec, PolicyView
+from sottac_jax.training import learner
+from sottac_jax.training.episodes import (
+    EpisodeCarry,
+    EpisodeStats,
+    EvalMetrics,
+    Transition,
+    count_eval_step,
+    count_step,
+    eval_result,
+)
+from sottac_jax.training.lanes import LaneMesh, LaneProgram
+from sottac_jax.training.learner import HParams, LearnerSpec, PolicyView
 
 
 class EnvCarry(NamedTuple):

@@ -4,8 +4,8 @@
 chunk, ``chunk_result`` turns the chunk's metrics (and the evaluation after
 it, if any) into ``metrics.csv`` rows and the lanes that died, and
 ``advance`` gives the program's record after it. The host loop
-(``sottac_jax.run``) runs the chunk, calls these, and hands the result to
-its sinks (``sottac_jax.sinks``).
+(``sottac_jax.runs.run``) runs the chunk, calls these, and hands the result to
+its sinks (``sottac_jax.runs.sinks``).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sottac_jax.episodes import EvalMetrics
-from sottac_jax.learner import IterationMetrics
-from sottac_jax.run_files import lane_rows
-from sottac_jax.run_record import Failure, GroupRecord
+from sottac_jax.runs.run_files import lane_rows
+from sottac_jax.runs.run_record import Failure, GroupRecord
+from sottac_jax.training.episodes import EvalMetrics
+from sottac_jax.training.learner import IterationMetrics
 
 
 @dataclasses.dataclass(frozen=True)

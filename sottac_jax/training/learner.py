@@ -17,7 +17,7 @@ iteration of the two-timescale scheme on a batch ``Transition [T, N, ...]``:
 
 1. critic first, on the fast timescale: ``critic_epochs`` Adam passes of
    semi-gradient TD(0) over the batch (or of regression on λ-returns);
-2. one call of the method's actor-step rule (``sottac_jax.methods.RULES``:
+2. one call of the method's actor-step rule (``sottac_jax.actors.methods.RULES``:
    the curvature methods' ``actor_step``, PPO's epochs) with the updated
    critic's ``Â`` and ``Q̂``
    (TD(0), or GAE with ``gae_lambda > 0``), so that the critic is
@@ -44,11 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sottac_jax import critics, methods
+from sottac_jax.actors import methods
 from sottac_jax.config import TrainConfig
+from sottac_jax.core import critics
+from sottac_jax.core.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP, validate_policy
 from sottac_jax.envs.base import ActionSpace
-from sottac_jax.episodes import EpisodeStats, Transition
-from sottac_jax.policies import GaussianMLP, LinearSoftmax, SoftmaxMLP, validate_policy
+from sottac_jax.training.episodes import EpisodeStats, Transition
 
 Params = Any
 

@@ -23,10 +23,10 @@ import time
 import jax
 import numpy as np
 
-from sottac_jax import learner
-from sottac_jax.drivers import make_driver
-from sottac_jax.lanes import LaneMesh, config_lanes
-from sottac_jax.grid import seed_lanes
+from sottac_jax.runs.grid import seed_lanes
+from sottac_jax.training import learner
+from sottac_jax.training.drivers import make_driver
+from sottac_jax.training.lanes import LaneMesh, config_lanes
 
 
 def _median_time(fn, repeats: int) -> float:

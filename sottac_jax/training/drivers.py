@@ -1,4 +1,4 @@
-"""Drivers: a learner and a collector composed over lanes (``sottac_jax.lanes``).
+"""Drivers: a learner and a collector composed over lanes (``sottac_jax.training.lanes``).
 
 A driver runs every lane of one static configuration in one
 ``jit(vmap(...))`` program per phase (init, a chunk of iterations,
@@ -12,8 +12,8 @@ evaluation), its lane axis sharded over a one-dimensional device mesh
 
 Both are a ``Driver``: they take and return the same ``RunState`` and
 metrics, and an iteration is the same ``rollout`` then ``update`` in both,
-so the host loop in ``sottac_jax.run`` and the phase timing in
-``sottac_jax.phases`` do not know which one they drive.
+so the host loop in ``sottac_jax.runs.run`` and the phase timing in
+``sottac_jax.analysis.phases`` do not know which one they drive.
 """
 
 from __future__ import annotations
@@ -26,11 +26,12 @@ import flax.struct
 import jax
 import numpy as np
 
-from sottac_jax import collectors, envs, learner, processes
+from sottac_jax import envs
 from sottac_jax.config import TrainConfig
-from sottac_jax.episodes import EpisodeStats, EvalMetrics, Transition
-from sottac_jax.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes
-from sottac_jax.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView
+from sottac_jax.training import collectors, learner, processes
+from sottac_jax.training.episodes import EpisodeStats, EvalMetrics, Transition
+from sottac_jax.training.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes
+from sottac_jax.training.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView
 
 
 @flax.struct.dataclass

@@ -19,18 +19,17 @@ curvature (``PPOInfo``), which the learner records as NaN.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
-
 import math
+from typing import Any, NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 import optax
 
-from sottac_jax import trust_region
-from sottac_jax.curvature import batched_log_prob
-from sottac_jax.actor_rule import ActorBatch, ActorRule, standardize
+from sottac_jax.actors import trust_region
+from sottac_jax.actors.actor_rule import ActorBatch, ActorRule, standardize
+from sottac_jax.core.curvature import batched_log_prob
 
 Params = Any
 

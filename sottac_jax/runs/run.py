@@ -4,22 +4,22 @@
 ``grid`` (hyperparameter name -> values) for every seed of ``config``; the
 points that differ only in traced hyperparameters (``learner.TRACED``) are
 lanes of one program, a grid over a static one runs one program per static
-value, inside the same call (``sottac_jax.grid``). ``run_experiment(config,
+value, inside the same call (``sottac_jax.runs.grid``). ``run_experiment(config,
 out_dir)`` is a sweep of one point and writes ``python -m experiments.train``'s files.
 
 Between chunks the host evaluates, turns the chunk's metrics into rows and
-the lanes that died (``sottac_jax.chunks``), hands them to its sinks
-(``metrics.csv``, TensorBoard, the progress bar: ``sottac_jax.sinks``) and
+the lanes that died (``sottac_jax.runs.chunks``), hands them to its sinks
+(``metrics.csv``, TensorBoard, the progress bar: ``sottac_jax.runs.sinks``) and
 saves a checkpoint when one is due (``RunOptions``). The folder exists from
 the start with ``summary.json``'s ``status`` saying where the run is
-(``sottac_jax.run_folder``). SIGINT or SIGTERM stops the run after the
+(``sottac_jax.runs.run_folder``). SIGINT or SIGTERM stops the run after the
 chunk with a checkpoint (``RunInterrupted``); ``resume=True`` continues it
-from its newest loadable checkpoint (``sottac_jax.run_record``) to exactly
+from its newest loadable checkpoint (``sottac_jax.runs.run_record``) to exactly
 the files an uninterrupted run writes (timings aside) for the envs stepped
 inside JAX. Host-stepped envs (gymnasium) cannot be saved: a resumed run
 restarts them (``HostDriver.restore``), so its numbers differ from the resume on.
 
-Under several processes (``sottac_jax.processes``) every process runs this
+Under several processes (``sottac_jax.training.processes``) every process runs this
 loop over all lanes' outputs, gathered, and only process 0 writes the folder.
 """
 
@@ -39,20 +39,40 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from sottac_jax import envs, processes, run_folder, sweep
-from sottac_jax.chunks import ChunkResult, Program, advance, chunk_result, nonfinite
+from sottac_jax import envs
 from sottac_jax.config import TrainConfig
-from sottac_jax.drivers import make_driver
-from sottac_jax.grid import Group, Point, grid_points, group_lane_ids, group_lanes, groups_of
-from sottac_jax.interrupts import RunInterrupted, StopRequest
-from sottac_jax.lanes import LaneMesh, Lanes, pad_lanes, real_lanes
-from sottac_jax.provenance import provenance
-from sottac_jax.run_files import HP_PREFIX, metric_columns, write_run
-from sottac_jax.run_record import (Final, GroupRecord, Origin, ResumeError, RunLog, Start, load_run, now, resumed,
-                                   write_config)
-from sottac_jax.sinks import (Checkpoints, ChunkReport, MetricsCsv, ProgressBar, ProgressFn, Sink, TensorBoard,
-                              lanes_said)
-from sottac_jax.summaries import run_summary
+from sottac_jax.runs import run_folder, sweep
+from sottac_jax.runs.chunks import ChunkResult, Program, advance, chunk_result, nonfinite
+from sottac_jax.runs.grid import Group, Point, grid_points, group_lane_ids, group_lanes, groups_of
+from sottac_jax.runs.interrupts import RunInterrupted, StopRequest
+from sottac_jax.runs.provenance import provenance
+from sottac_jax.runs.run_files import HP_PREFIX, metric_columns, write_run
+from sottac_jax.runs.run_record import (
+    Final,
+    GroupRecord,
+    Origin,
+    ResumeError,
+    RunLog,
+    Start,
+    load_run,
+    now,
+    resumed,
+    write_config,
+)
+from sottac_jax.runs.sinks import (
+    Checkpoints,
+    ChunkReport,
+    MetricsCsv,
+    ProgressBar,
+    ProgressFn,
+    Sink,
+    TensorBoard,
+    lanes_said,
+)
+from sottac_jax.runs.summaries import run_summary
+from sottac_jax.training import processes
+from sottac_jax.training.drivers import make_driver
+from sottac_jax.training.lanes import LaneMesh, Lanes, pad_lanes, real_lanes
 
 # summary.json keys that differ between runs of the same config on the same machine.
 VOLATILE_SUMMARY_KEYS = ("compile_s", "last_start_compile_s", "wall_s", "train_s", "env_steps_per_s",
@@ -77,7 +97,7 @@ class RunOptions:
 
     checkpoint_every: float = 60.0
     keep_checkpoints: int = 2
-    tensorboard: bool = False  # event files under <run>/tensorboard (sottac_jax.tensorboard)
+    tensorboard: bool = False  # event files under <run>/tensorboard (sottac_jax.runs.tensorboard)
 
     def validate(self) -> "RunOptions":
         if not (math.isfinite(self.checkpoint_every) and self.checkpoint_every >= 0):

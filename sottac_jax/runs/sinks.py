@@ -16,13 +16,14 @@ from typing import Callable, NamedTuple, Protocol
 import numpy as np
 from tqdm import tqdm
 
-from sottac_jax import processes, run_folder
-from sottac_jax.checkpoints import Checkpointer
-from sottac_jax.chunks import ChunkResult, Program
-from sottac_jax.episodes import EvalMetrics
-from sottac_jax.learner import IterationMetrics
-from sottac_jax.run_files import HP_PREFIX
-from sottac_jax.tensorboard import TensorBoardLog, lane_name
+from sottac_jax.runs import run_folder
+from sottac_jax.runs.checkpoints import Checkpointer
+from sottac_jax.runs.chunks import ChunkResult, Program
+from sottac_jax.runs.run_files import HP_PREFIX
+from sottac_jax.runs.tensorboard import TensorBoardLog, lane_name
+from sottac_jax.training import processes
+from sottac_jax.training.episodes import EvalMetrics
+from sottac_jax.training.learner import IterationMetrics
 
 
 class ChunkReport(NamedTuple):
@@ -56,7 +57,7 @@ class MetricsCsv:
 
 
 class TensorBoard:
-    """TensorBoard event files, a writer per lane (``sottac_jax.tensorboard``)."""
+    """TensorBoard event files, a writer per lane (``sottac_jax.runs.tensorboard``)."""
 
     def __init__(self, out_dir: Path, grid: dict, points, seeds):
         self._hp_keys = [HP_PREFIX + n for n in grid]

@@ -13,7 +13,7 @@ Every policy is a frozen dataclass of static hyperparameters with pure methods
 - ``entropy(params, obs) -> []`` and ``kl(params_old, params_new, obs) -> []``,
   the exact ``KL(π_old(·|s) ‖ π_new(·|s))`` (the trust-region step's measure).
 
-``log_prob`` for one sample is what ``sottac_jax.curvature`` differentiates.
+``log_prob`` for one sample is what ``sottac_jax.core.curvature`` differentiates.
 """
 
 from __future__ import annotations

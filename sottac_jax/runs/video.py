@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sottac_jax import learner
-from sottac_jax.learner import LearnerSpec, PolicyView
+from sottac_jax.training import learner
+from sottac_jax.training.learner import LearnerSpec, PolicyView
 
 FORMATS = (".gif", ".mp4")
 FPS = 30

@@ -1,0 +1,1 @@
+"""The actor-step rules: one interface (``actor_rule``), the curvature methods, the trust-region step, PPO."""
