@@ -22,7 +22,7 @@ from sottac_jax.actors.methods import METHODS
 from sottac_jax.config import TrainConfig
 from sottac_jax.defaults import default_config
 from sottac_jax.runs.run import RunOptions
-from sottac_jax.runs.run_record import config_diff, load_run
+from sottac_jax.runs.run_record import load_run
 
 SPECIAL = {"env", "method", "seeds", "total_steps"}
 
@@ -256,7 +256,7 @@ def resumed_config(args: argparse.Namespace, grid: dict | None = None) -> tuple[
     saved, saved_grid = load_run(args.resume)
     given = {"env": args.env, "method": args.method, "seeds": None if args.seeds is None else tuple(args.seeds),
              **given_overrides(args)}
-    diff = [(name, value) for name, (_, value) in config_diff(saved, {n: v for n, v in given.items() if v is not None}).items()]
+    diff = [(name, value) for name, (_, value) in saved.diff({n: v for n, v in given.items() if v is not None}).items()]
     if grid is not None and grid != saved_grid:
         diff.append(("grid", grid))
     if diff:

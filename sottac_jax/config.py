@@ -40,6 +40,11 @@ PAPER_SEEDS = (42, 100, 2026, 777, 1234)
 GROUPS = ("traced", "static", "run")
 
 
+def tuples(value):
+    """A JSON value with its lists back as the tuples they were written from (seeds, network widths)."""
+    return tuple(tuples(v) for v in value) if isinstance(value, list) else value
+
+
 def _field(default: Any, help: str, *, group: str, switch: str | None = None):
     if group not in GROUPS:
         raise ValueError(f"unknown field group {group!r}; valid: {', '.join(GROUPS)}")
@@ -213,6 +218,21 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, fields: dict, where: str = "the saved config") -> "TrainConfig":
+        """The config of ``to_dict()`` read back from JSON (lists as the tuples they were);
+        ``ValueError`` naming the fields this version does not know."""
+        unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"{where} has fields this version does not know: {', '.join(unknown)}")
+        return cls(**{k: tuples(v) for k, v in fields.items()})
+
+    def diff(self, given: "TrainConfig | dict", ignore=()) -> dict[str, tuple[Any, Any]]:
+        """Where ``given`` (a config, or some fields by name) differs from this one: ``{name: (mine, given)}``."""
+        mine = self.to_dict()
+        theirs = given.to_dict() if isinstance(given, TrainConfig) else given
+        return {k: (mine[k], v) for k, v in theirs.items() if k not in ignore and mine[k] != v}
 
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` saying what is wrong and what is allowed."""

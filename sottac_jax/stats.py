@@ -76,6 +76,9 @@ def holm(p_values) -> list[float | None]:
 def bootstrap_ci(x, statistic=np.mean, confidence: float = CONFIDENCE) -> tuple[float | None, float | None]:
     """``confidence`` bootstrap interval of ``statistic`` over the seeds in ``x``.
 
+    ``statistic(sample, axis=-1)`` reduces along ``axis`` (as ``np.mean`` does), so that
+    scipy evaluates every resample in one call; the interval is the one a call per resample gives.
+
     ``(None, None)`` for fewer than two values; a sample with no spread gives
     the value itself at both ends (scipy's BCa is undefined there).
     """
@@ -88,11 +91,11 @@ def bootstrap_ci(x, statistic=np.mean, confidence: float = CONFIDENCE) -> tuple[
         value = float(statistic(x))
         return value, value
     res = stats.bootstrap((x,), statistic, confidence_level=confidence, n_resamples=RESAMPLES, method="BCa",
-                          rng=np.random.default_rng(BOOTSTRAP_SEED), vectorized=False)
+                          rng=np.random.default_rng(BOOTSTRAP_SEED), vectorized=True)
     low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
     if not (math.isfinite(low) and math.isfinite(high)):  # BCa degenerate (e.g. few distinct values)
         res = stats.bootstrap((x,), statistic, confidence_level=confidence, n_resamples=RESAMPLES,
-                              method="percentile", rng=np.random.default_rng(BOOTSTRAP_SEED), vectorized=False)
+                              method="percentile", rng=np.random.default_rng(BOOTSTRAP_SEED), vectorized=True)
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
     return low, high
 
@@ -100,7 +103,7 @@ def bootstrap_ci(x, statistic=np.mean, confidence: float = CONFIDENCE) -> tuple[
 def iqm_ci(x, confidence: float = CONFIDENCE) -> tuple[float | None, float | None]:
     from scipy import stats
 
-    return bootstrap_ci(x, lambda s: stats.trim_mean(s, 0.25), confidence)
+    return bootstrap_ci(x, lambda s, axis=-1: stats.trim_mean(s, 0.25, axis=axis), confidence)
 
 
 def probability_of_improvement(x, y) -> float:

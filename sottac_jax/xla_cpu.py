@@ -60,7 +60,7 @@ def use_cores() -> int | None:
 
     XLA:CPU runs a program like a chunk on about one core, so one device leaves
     the others idle; each device runs the lane program over its own lanes
-    (``drivers.LaneMesh``), and a lane gives the same numbers on any number of
+    (``lanes.LaneMesh``), and a lane gives the same numbers on any number of
     devices. Measured on 2 cores: CartPole's 80-lane sweep 1.84× and its
     five-seed run 1.36× faster on two devices, compiling once
     (``device_copies``). Not for MJX, whose programs must not run side by side

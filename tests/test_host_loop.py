@@ -11,9 +11,9 @@ import json
 import numpy as np
 import pytest
 
-from sottac_jax.config import TrainConfig
+from sottac_jax.config import TrainConfig, tuples
 from sottac_jax.runs.chunks import Program, advance, chunk_result, nonfinite
-from sottac_jax.runs.run_record import Failure, Final, GroupRecord, RunLog, config_diff, config_from_dict, tuples
+from sottac_jax.runs.run_record import Failure, Final, GroupRecord, RunLog
 from sottac_jax.runs.sinks import compile_said, lanes_said
 from sottac_jax.runs.summaries import mean_curve_steps_to_threshold, per_seed_curves
 from sottac_jax.training.episodes import EvalMetrics
@@ -100,14 +100,14 @@ def test_the_loop_state_reads_back_from_json_as_it_was():
 
 def test_a_saved_config_reads_back_and_its_differences_are_named():
     config = TrainConfig(seeds=(1, 2), critic_hidden=(16, 16))
-    saved = config_from_dict(json.loads(json.dumps(config.to_dict())))
+    saved = TrainConfig.from_dict(json.loads(json.dumps(config.to_dict())))
     assert saved == config and tuples([[1, 2], 3]) == ((1, 2), 3)
-    assert config_diff(saved, config.replace(actor_lr=3.0, total_steps=5)) == {"total_steps": (300_000, 5),
+    assert saved.diff(config.replace(actor_lr=3.0, total_steps=5)) == {"total_steps": (300_000, 5),
                                                                                  "actor_lr": (10.0, 3.0)}
-    assert config_diff(saved, config.replace(total_steps=5), ignore=("total_steps",)) == {}
-    assert config_diff(saved, {"seeds": (1, 3)}) == {"seeds": ((1, 2), (1, 3))}
+    assert saved.diff(config.replace(total_steps=5), ignore=("total_steps",)) == {}
+    assert saved.diff({"seeds": (1, 3)}) == {"seeds": ((1, 2), (1, 3))}
     with pytest.raises(ValueError, match="does not know: nope"):
-        config_from_dict({**config.to_dict(), "nope": 1})
+        TrainConfig.from_dict({**config.to_dict(), "nope": 1})
 
 
 def test_per_seed_curves_are_cut_to_the_iterations_every_seed_has():

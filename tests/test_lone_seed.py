@@ -2,7 +2,7 @@
 
 Through the command itself (``python -m experiments.train``, in process), so
 through every layer between the flags and the program, where a lone seed is
-padded to a lane program of width two (``drivers.LaneMesh.width``): a vmap of
+padded to a lane program of width two (``lanes.LaneMesh.width``): a vmap of
 width one rounds differently on XLA:CPU, and a run of one seed would then part
 from the same seed run beside another.
 """

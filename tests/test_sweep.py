@@ -105,10 +105,33 @@ def test_a_method_grid_runs_one_program_per_method_and_each_lane_is_its_train_ru
     assert summary["static"] == ["method"] and summary["traced"] == [] and summary["lanes"] == 4
     rows = _rows(tmp_path / "s" / "metrics.csv")
     for method in ("acgn1", "ppo"):
-        run_experiment(config.replace(method=method), tmp_path / method, progress=False)
+        alone = default_config("cartpole", method, seeds=(42, 100), actor_lr=0.01, **TINY)
+        run_experiment(alone, tmp_path / method, progress=False)
         mine = [{k: v for k, v in r.items() if k != "hp_method"} for r in rows if r["hp_method"] == method]
         assert mine == _rows(tmp_path / method / "metrics.csv")
         assert all((r["curvature"] == "nan") == (method == "ppo") for r in mine)
+
+
+def test_a_method_point_starts_from_that_methods_defaults_and_keeps_the_flags_given():
+    """npg's damping is positive where ACGN2's is negative: a method grid must not carry one into the other."""
+    from sottac_jax.runs.grid import grid_points
+    from sottac_jax.runs.sweep import validate_grid
+
+    base = default_config("cartpole", "acgn2", seeds=(1, 2), gamma=0.97, total_steps=8192)
+    grid = validate_grid(base, {"method": ("npg", "acgn2")})
+    npg, acgn2 = (p.config for p in grid_points(base, grid))
+    assert acgn2 == base
+    assert npg == default_config("cartpole", "npg", seeds=(1, 2), gamma=0.97, total_steps=8192)
+    assert npg.damping > 0 > acgn2.damping
+
+
+def test_the_command_sweeps_over_methods_with_their_own_defaults(tmp_path, capsys):
+    flags = ["--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2", "--total-steps", "256",
+             "--eval-episodes", "4", "--final-eval-episodes", "16", "--critic-hidden", "16", "--quiet"]
+    sweep_cli.main(["--env", "cartpole", "--grid", "method=npg,acgn2", "--seeds", "1", "2", *flags,
+                    "--out", str(tmp_path / "s")])
+    rows = _rows(tmp_path / "s" / "metrics.csv")
+    assert {r["hp_method"] for r in rows} == {"npg", "acgn2"} and "npg" in capsys.readouterr().out
 
 
 def test_a_diverging_point_is_marked_and_the_others_go_on(tmp_path):

@@ -171,6 +171,66 @@ def curvature_operator(config: ActorConfig, log_prob, params: Params, batch: Act
     return curvature.acgn2(log_prob, params, batch.obs, batch.actions, batch.occupancy * q)
 
 
+class _Solve(NamedTuple):
+    """What the solve of ``A Δ = g`` reports (zeros for vanilla, which has no system)."""
+
+    rejected: chex.Array
+    iterations: chex.Array
+    residual: chex.Array
+    curvature: chex.Array
+
+
+def _direction(config: ActorConfig, operator, g: Params, grad_norm: chex.Array) -> tuple[Params, _Solve]:
+    """``Δ``: ``g`` for vanilla, else ``A⁻¹ g`` for ``A = sign·(C + λI)`` by CG or the inner iteration,
+    replaced by the fallback ``g/|λ|`` where the filter rejects it."""
+    dtype = grad_norm.dtype
+    if operator is None:
+        zero = jnp.zeros((), dtype)
+        return g, _Solve(jnp.zeros((), bool), jnp.zeros((), jnp.int32), zero, zero)
+    # A = sign·(C + λI) is positive definite when the filter passes:
+    # sign = −1 for the Hessian approximations, +1 for the Fisher.
+    sign = 1.0 if config.method in FISHER_METHODS else -1.0
+    lam = config.damping
+
+    def matvec(v):
+        return optax.tree.add_scale(optax.tree.scale(sign, operator(v)), sign * lam, v)
+
+    if config.solver == "cg":
+        x, info = solvers.conjugate_gradient(matvec, g, max_iters=config.max_iters, tol=config.cg_tol)
+    else:
+        x, info = solvers.inner_iteration(
+            matvec, g, step_size=config.inner_step_size, num_iters=config.max_iters
+        )
+    rejected = info.nonpositive_curvature | ~jnp.isfinite(optax.tree.norm(x))
+    if config.curvature_filter == "lanczos":
+        eig = solvers.lanczos_extreme_eigenvalues(matvec, g, num_iters=config.lanczos_iters)
+        # Lanczos needs a non-zero start; a zero gradient gives a zero step anyway.
+        rejected = rejected | ((eig.min_eigenvalue <= 0.0) & (grad_norm > 0.0))
+    fallback = optax.tree.scale(1.0 / abs(lam), g)
+    direction = optax.tree.where(rejected, fallback, x)
+    curv = jnp.where(optax.tree.norm(x) > 0.0, sign * info.rayleigh - lam, 0.0)
+    return direction, _Solve(rejected, info.iterations, info.residual_norm, curv)
+
+
+def _trust_region_scale(config: ActorConfig, log_prob, params: Params, batch: ActorBatch, direction: Params, kl):
+    """The step's scale ``√(2δ / Δᵀ F Δ)``, backtracked by the line search when it is on, and the
+    line search's exact KL (``None`` without it)."""
+    quadratic = trust_region.fisher_quadratic(log_prob, params, batch.obs, batch.actions, direction)
+    scale = trust_region.kl_scale(quadratic, config.max_kl)
+    if not config.line_search:
+        return scale, None
+    weights = batch.occupancy * batch.advantages
+    search = trust_region.line_search(
+        trust_region.surrogate_gain(log_prob, params, batch.obs, batch.actions, weights),
+        lambda p: trust_region.mean_kl(kl, params, p, batch.obs),
+        params,
+        optax.tree.scale(scale, direction),
+        config.max_kl,
+        config.max_backtracks,
+    )
+    return scale * search.fraction, search.kl
+
+
 def actor_step(
     config: ActorConfig,
     log_prob,
@@ -201,66 +261,21 @@ def actor_step(
     grad_norm = optax.tree.norm(g)
     dtype = grad_norm.dtype
     operator = curvature_operator(config, log_prob, params, batch)
-
-    if operator is None:
-        direction = g
-        rejected = jnp.zeros((), bool)
-        iterations = jnp.zeros((), jnp.int32)
-        residual = jnp.zeros((), dtype)
-        curv = jnp.zeros((), dtype)
-    else:
-        # A = sign·(C + λI) is positive definite when the filter passes:
-        # sign = −1 for the Hessian approximations, +1 for the Fisher.
-        sign = 1.0 if config.method in FISHER_METHODS else -1.0
-        lam = config.damping
-
-        def matvec(v):
-            return optax.tree.add_scale(optax.tree.scale(sign, operator(v)), sign * lam, v)
-
-        if config.solver == "cg":
-            x, info = solvers.conjugate_gradient(matvec, g, max_iters=config.max_iters, tol=config.cg_tol)
-        else:
-            x, info = solvers.inner_iteration(
-                matvec, g, step_size=config.inner_step_size, num_iters=config.max_iters
-            )
-        rejected = info.nonpositive_curvature | ~jnp.isfinite(optax.tree.norm(x))
-        if config.curvature_filter == "lanczos":
-            eig = solvers.lanczos_extreme_eigenvalues(matvec, g, num_iters=config.lanczos_iters)
-            # Lanczos needs a non-zero start; a zero gradient gives a zero step anyway.
-            rejected = rejected | ((eig.min_eigenvalue <= 0.0) & (grad_norm > 0.0))
-        fallback = optax.tree.scale(1.0 / abs(lam), g)
-        direction = optax.tree.where(rejected, fallback, x)
-        iterations = info.iterations
-        residual = info.residual_norm
-        curv = jnp.where(optax.tree.norm(x) > 0.0, sign * info.rayleigh - lam, 0.0)
-
-    step_kl = None
+    direction, solve = _direction(config, operator, g, grad_norm)
     if config.trust_region:
-        quadratic = trust_region.fisher_quadratic(log_prob, params, batch.obs, batch.actions, direction)
-        scale = trust_region.kl_scale(quadratic, config.max_kl)
-        if config.line_search:
-            weights = batch.occupancy * batch.advantages
-            search = trust_region.line_search(
-                trust_region.surrogate_gain(log_prob, params, batch.obs, batch.actions, weights),
-                lambda p: trust_region.mean_kl(kl, params, p, batch.obs),
-                params,
-                optax.tree.scale(scale, direction),
-                config.max_kl,
-                config.max_backtracks,
-            )
-            scale, step_kl = scale * search.fraction, search.kl
+        scale, step_kl = _trust_region_scale(config, log_prob, params, batch, direction, kl)
     else:
-        scale = step_size
+        scale, step_kl = step_size, None
     new_params = optax.tree.add_scale(params, scale, direction)
     if step_kl is None:
         step_kl = jnp.zeros((), dtype) if kl is None else trust_region.mean_kl(kl, params, new_params, batch.obs)
     info = ActorInfo(
         grad_norm=grad_norm,
         step_norm=jnp.abs(scale) * optax.tree.norm(direction),
-        rejected=rejected,
-        solver_iterations=iterations,
-        solver_residual=residual,
-        curvature=curv.astype(dtype),
+        rejected=solve.rejected,
+        solver_iterations=solve.iterations,
+        solver_residual=solve.residual,
+        curvature=solve.curvature.astype(dtype),
         step_scale=jnp.asarray(scale, dtype),
         kl=jnp.asarray(step_kl, dtype),
     )

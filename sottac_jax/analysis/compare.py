@@ -35,7 +35,7 @@ from sottac_jax.analysis.phases import phase_seconds
 from sottac_jax.config import TrainConfig
 from sottac_jax.runs import run_folder
 from sottac_jax.runs.run import RunOptions, resume, run_experiment
-from sottac_jax.runs.run_record import config_diff, load_run
+from sottac_jax.runs.run_record import load_run
 from sottac_jax.runs.summaries import per_seed_curves
 
 # The paper's colours (its Figure 1).
@@ -55,7 +55,7 @@ def check_folders(configs: dict[str, TrainConfig], out_dir: Path):
         if not (folder / "config.json").exists():
             continue
         saved, _ = load_run(folder)
-        diff = config_diff(saved, config)
+        diff = saved.diff(config)
         if diff:
             raise ValueError(f"{folder} holds a run with other settings ({', '.join(diff)}); "
                              "choose a new --out or give the same flags")

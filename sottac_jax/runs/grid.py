@@ -14,6 +14,7 @@ import dataclasses
 import itertools
 
 from sottac_jax.config import TrainConfig
+from sottac_jax.defaults import default_config
 from sottac_jax.training.lanes import LaneMesh, Lanes, seed_keys
 from sottac_jax.training.learner import HParams, stack_hparams
 
@@ -32,13 +33,32 @@ class Point:
     config: TrainConfig
 
 
+def point_config(config: TrainConfig, values: dict) -> TrainConfig:
+    """``values`` applied to ``config`` (not validated).
+
+    A point with another ``method`` starts from that method's own defaults
+    (``defaults.default_config``), as a run of it would, keeping every field
+    in which ``config`` departs from its own method's defaults (the flags
+    given) and all of ``config``'s run fields (seeds, budget, evaluation):
+    npg's damping is positive where ACGN's is negative.
+    """
+    method = values.get("method", config.method)
+    if method != config.method:
+        own = default_config(config.env, config.method)
+        kept = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                if f.name not in ("env", "method")
+                and (f.metadata["group"] == "run" or getattr(config, f.name) != getattr(own, f.name))}
+        config = default_config(config.env, method, **kept)
+    return config.replace(**values)
+
+
 def grid_points(config: TrainConfig, grid: dict[str, tuple]) -> list[Point]:
-    """Every point of the product ``grid`` applied to ``config`` (validated), in grid order."""
+    """Every point of the product ``grid`` applied to ``config`` (``point_config``, validated), in grid order."""
     names = list(grid)
     points = []
     for combo in itertools.product(*(grid[n] for n in names)):
         values = dict(zip(names, combo))
-        points.append(Point(values=values, config=config.replace(**values).validate()))
+        points.append(Point(values=values, config=point_config(config, values).validate()))
     return points
 
 

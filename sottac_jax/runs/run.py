@@ -2,7 +2,7 @@
 
 ``run_sweep(config, grid, out_dir)`` runs every point of the product
 ``grid`` (hyperparameter name -> values) for every seed of ``config``; the
-points that differ only in traced hyperparameters (``learner.TRACED``) are
+points that differ only in traced hyperparameters (``TrainConfig`` fields marked traced) are
 lanes of one program, a grid over a static one runs one program per static
 value, inside the same call (``sottac_jax.runs.grid``). ``run_experiment(config,
 out_dir)`` is a sweep of one point and writes ``python -m experiments.train``'s files.

@@ -17,38 +17,18 @@ import os
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
-from sottac_jax.config import TrainConfig
+from sottac_jax.config import TrainConfig, tuples
 from sottac_jax.runs import run_folder
 from sottac_jax.runs.checkpoints import Checkpointer, CheckpointError
 from sottac_jax.runs.run_files import EVAL_COLUMNS
 
-LOOP_VERSION = 1
+# 2: the lane hyperparameters in a checkpoint follow ``TrainConfig``'s traced fields in their order
+# (they were in a hand-written order before), so a version-1 checkpoint would restore them permuted.
+LOOP_VERSION = 2
 
 
 class ResumeError(ValueError):
     """A run folder cannot be continued as asked (said before anything is compiled)."""
-
-
-def tuples(value):
-    """A JSON value with its lists back as the tuples they were written from (seeds, network widths)."""
-    return tuple(tuples(v) for v in value) if isinstance(value, list) else value
-
-
-def config_from_dict(fields: dict, where: str = "the saved config") -> TrainConfig:
-    """The ``TrainConfig`` of ``TrainConfig.to_dict()`` read back from JSON; ``ValueError`` naming
-    the fields this version does not know."""
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(fields) - known)
-    if unknown:
-        raise ValueError(f"{where} has fields this version does not know: {', '.join(unknown)}")
-    return TrainConfig(**{k: tuples(v) for k, v in fields.items()})
-
-
-def config_diff(saved: TrainConfig, given: TrainConfig | dict, ignore=()) -> dict[str, tuple[Any, Any]]:
-    """Where ``given`` (a config, or some fields by name) differs from ``saved``: ``{name: (saved, given)}``."""
-    theirs = saved.to_dict()
-    mine = given.to_dict() if isinstance(given, TrainConfig) else given
-    return {k: (theirs[k], v) for k, v in mine.items() if k not in ignore and theirs[k] != v}
 
 
 def write_config(out_dir: Path, config: TrainConfig, grid: dict):
@@ -65,7 +45,7 @@ def load_run(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, tuple]]
         raise ResumeError(f"{out_dir} is not a run folder: cannot read {path.name} ({err})") from None
     base, grid = (saved["base"], saved["grid"]) if "base" in saved else (saved, {})
     try:
-        config = config_from_dict(base, str(path))
+        config = TrainConfig.from_dict(base, str(path))
     except ValueError as err:
         raise ResumeError(str(err)) from None
     return config, {k: tuples(v) for k, v in grid.items()}
@@ -142,7 +122,8 @@ class RunLog:
     @classmethod
     def from_json(cls, loop: dict) -> "RunLog":
         if loop.get("version") != LOOP_VERSION:
-            raise ResumeError(f"checkpoint loop state version {loop.get('version')}, this code reads {LOOP_VERSION}")
+            raise ResumeError(f"checkpoint loop state version {loop.get('version')}, this code reads {LOOP_VERSION}: "
+                              "the run was written by an older sottac_jax; resume it with that version, or start it again")
         # JSON has no tuples: a swept width (``hp_critic_hidden``) comes back as a list.
         rows = [{k: tuples(v) for k, v in row.items()} for row in loop["rows"]]
         return cls(rows=rows, timing=list(loop["timing"]), env_steps=loop["env_steps"],
@@ -169,7 +150,7 @@ class RunLog:
 
 def check_same_run(saved: TrainConfig, saved_grid: dict, config: TrainConfig, grid: dict):
     """``ResumeError`` unless ``config`` and ``grid`` are the saved run's (its budget may differ)."""
-    diff = config_diff(saved, config, ignore=("total_steps",))
+    diff = saved.diff(config, ignore=("total_steps",))
     if diff:
         raise ResumeError("a resumed run keeps its configuration; these differ from the saved run's: "
                           + ", ".join(f"{k} ({theirs!r} saved, {mine!r} given)" for k, (theirs, mine) in diff.items()))

@@ -17,6 +17,7 @@ import numpy as np
 
 from sottac_jax.config import TrainConfig
 from sottac_jax.runs import run_folder
+from sottac_jax.runs.grid import point_config
 from sottac_jax.runs.run_files import HP_PREFIX, write_metrics, write_timing
 from sottac_jax.runs.summaries import final_stats, mean_curve_steps_to_threshold, summarize_seeds
 
@@ -33,8 +34,9 @@ def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
     """``grid`` as ``{name: tuple of values}``, or ``ValueError`` saying what is wrong.
 
     Checks the names, that every list is non-empty without repeats, that
-    each value validates in the base config (range and sign), and that every
-    point of the product does.
+    each value validates in the base config (range and sign; a ``method``
+    with its own defaults, ``grid.point_config``), and that every point of
+    the product does.
     """
     names = sweepable()
     out = {}
@@ -49,14 +51,14 @@ def validate_grid(config: TrainConfig, grid: dict) -> dict[str, tuple]:
             raise ValueError(f"grid {name}: each value may appear once; repeated: {', '.join(repeated)}")
         for value in values:
             try:
-                config.replace(**{name: value}).validate()
+                point_config(config, {name: value}).validate()
             except ValueError as err:
                 raise ValueError(f"grid {name}={value!r}: {err}") from None
         out[name] = values
     for combo in itertools.product(*out.values()):
         point = dict(zip(out, combo))
         try:
-            config.replace(**point).validate()
+            point_config(config, point).validate()
         except ValueError as err:
             raise ValueError(f"grid point {', '.join(f'{k}={v!r}' for k, v in point.items())}: {err}") from None
     return out
