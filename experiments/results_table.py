@@ -2,11 +2,14 @@
 
     python -m experiments.results_table docs/results/run-records/cartpole/* --out docs/results/cartpole.md
     python -m experiments.results_table --recorded docs/results/recorded/humanoid.json --out docs/results/humanoid.md
+    python -m experiments.results_table --summary docs/results/{cartpole,lunarlander,reacher,humanoid}.md --out README.md
 
 Without ``--out`` the table is printed. With it, only the page's block
 between ``<!-- generated: ... -->`` and ``<!-- end generated -->`` is
 replaced (a page without one gets it under its title); ``--check`` writes
 nothing and exits 1 when the page's block is not what the runs give.
+``--summary PAGE...`` makes one line per results page instead (each method's
+mean ± std), read again from the sources each page's marker names.
 """
 
 from __future__ import annotations
@@ -25,18 +28,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recorded", metavar="FILE", help="a recorded JSON file instead of run folders")
     p.add_argument("--out", metavar="PAGE", help="the markdown page whose generated block is replaced")
     p.add_argument("--check", action="store_true", help="with --out: exit 1 if the page is not up to date")
+    p.add_argument("--summary", nargs="+", metavar="PAGE", help="results pages: one line each, every method's "
+                   "mean ± std (the README's table)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if bool(args.runs) == bool(args.recorded):
-        parser.error("give run folders or --recorded FILE (one of the two)")
+    if (bool(args.runs) + bool(args.recorded) + bool(args.summary)) != 1:
+        parser.error("give run folders, --recorded FILE or --summary PAGE... (one of the three)")
+    if args.summary and not args.out:
+        parser.error("--summary needs --out PAGE (its links are relative to it)")
     if args.check and not args.out:
         parser.error("--check needs --out PAGE")
     try:
-        if args.recorded:
+        if args.summary:
+            body = results_table.summary_from_pages(args.summary, args.out)
+        elif args.recorded:
             header, rows = results_table.read_recorded(args.recorded)
             body = results_table.recorded_markdown(header, rows)
         else:
@@ -48,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     words = ["python -m experiments.results_table", *map(shlex.quote, args.runs)]
     words += [f"--recorded {shlex.quote(args.recorded)}"] if args.recorded else []
+    words += ["--summary", *map(shlex.quote, args.summary)] if args.summary else []
     command = " ".join(words + [f"--out {shlex.quote(args.out)}"])
     page = Path(args.out)
     old = page.read_text() if page.exists() else f"# {page.stem}\n"

@@ -126,3 +126,17 @@ def test_console_words():
     assert compile_said({"compile_s": 3.0, "last_start_compile_s": 3.0, "resumes": []}) == "compile 3.0 s"
     said = compile_said({"compile_s": 9.0, "last_start_compile_s": 2.0, "resumes": ["a", "b"]})
     assert said == "compile 2.0 s this start, 9.0 s over the run's 3 starts"
+
+
+def test_provenance_names_this_checkouts_commit():
+    """The module finds the checkout from its own place in it (it moved once and lost it)."""
+    import subprocess
+    from pathlib import Path
+
+    from sottac_jax.runs.provenance import git_commit
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True).stdout.strip()
+    assert git_commit().removesuffix("+dirty") == head

@@ -16,10 +16,12 @@ import pytest
 from scipy import stats as sps
 
 from experiments import results_table as command
+from sottac_jax.actors.methods import METHODS
 from sottac_jax.analysis import results_table
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "docs" / "results" / f"{env}.md" for env in ("cartpole", "lunarlander", "reacher", "humanoid")]
+README = ROOT / "README.md"
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +135,8 @@ def test_the_command_writes_the_page_and_checks_it(few, tmp_path, capsys):
 
 
 def test_every_results_page_is_what_its_command_gives():
-    for page in PAGES:
+    """The env pages and the README's summary (made from the pages' own sources) are up to date."""
+    for page in PAGES + [README]:
         marker = re.search(r"<!-- generated: python -m experiments\.results_table (.*?) -->", page.read_text())
         assert marker, f"{page.name} has no generated table"
         argv = shlex.split(marker.group(1))
@@ -143,6 +146,24 @@ def test_every_results_page_is_what_its_command_gives():
             assert command.main(argv + ["--check"]) == 0, f"{page.name} is stale: {marker.group(0)}"
         finally:
             os.chdir(old)
+
+
+def test_the_summary_line_of_a_page_is_each_methods_mean_and_sample_std(tmp_path):
+    rows = results_table.page_rows(PAGES[3])  # humanoid: recorded finals, and rows reported without them
+    line = next(ln for ln in results_table.summary_markdown([("h.md", rows)]).splitlines() if ln.startswith("| [h"))
+    cells = [c.strip() for c in line.strip("|").split("|")][1:]
+    for method, cell in zip(METHODS, cells):
+        row = next((r for r in rows if r.method == method), None)
+        if row is None:
+            assert cell == "–"
+        elif not row.finals:
+            assert cell.startswith(row.reported)
+        else:
+            x = np.asarray(row.finals)
+            assert cell.startswith(f"{x.mean():,.1f} ± {x.std(ddof=1):,.1f} ({x.size} seeds")
+    with pytest.raises(ValueError, match="no '<!-- generated"):
+        (tmp_path / "p.md").write_text("# p\n")
+        results_table.page_rows(tmp_path / "p.md")
 
 
 def test_the_committed_cartpole_runs_are_at_todays_defaults():

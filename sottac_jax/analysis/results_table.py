@@ -17,11 +17,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
+import shlex
 import statistics
 from pathlib import Path
 
 from sottac_jax import stats
+from sottac_jax.actors.methods import METHODS
+from sottac_jax.defaults import default_config
+from sottac_jax.runs.run_record import ResumeError, load_run
 
 # Below 4 seeds the 25 %-trimmed mean trims nothing (it is the mean), at 4 it
 # is the median of the middle two; a bootstrap over so few seeds has so few
@@ -69,9 +74,6 @@ def _config_flags(changed: dict) -> list[str]:
 
 def read_run(out_dir) -> Row:
     """The row of a finished ``train`` run folder (``ValueError`` for anything else)."""
-    from sottac_jax.defaults import default_config
-    from sottac_jax.runs.run import ResumeError, load_run
-
     out_dir = Path(out_dir)
     try:
         summary = json.loads((out_dir / "summary.json").read_text())
@@ -225,3 +227,53 @@ def replace_block(page: str, command: str, body: str) -> str:
         raise ValueError(f"the page opens a generated block but has no '{END}' after it")
     after = page[end + len(END):]
     return page[:starts[0].start()] + new + after.removeprefix("\n")
+
+
+def page_rows(page) -> list[Row]:
+    """The rows of a results page, read again from the sources its marker's command names
+    (run folders, or ``--recorded FILE``), relative to the working directory as the command is."""
+    found = START.search(Path(page).read_text())
+    if found is None:
+        raise ValueError(f"{page} has no '<!-- generated: ... -->' block to read its sources from")
+    words = shlex.split(found[1])[3:]  # after "python -m experiments.results_table"
+    if "--recorded" in words:
+        return read_recorded(words[words.index("--recorded") + 1])[1]
+    return [read_run(w) for w in words[:words.index("--out")] if not w.startswith("--")]
+
+
+def _budget(steps: int) -> str:
+    return f"{steps / 1e6:.1f} M" if steps >= 950_000 else f"{steps / 1e3:.0f} k"
+
+
+def summary_markdown(pages: list[tuple[str, list[Row]]]) -> str:
+    """One line per env (``(link, rows)``: its page and its rows), one column per method: the mean ±
+    sample std over seeds, with the seed count and the budget; "–" where a method has no row."""
+    lines = ["| env | " + " | ".join(METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
+    for link, rows in pages:
+        if not rows:
+            raise ValueError(f"{link}: no rows")
+        d = decimals(rows)
+        by_method = {r.method: r for r in rows}
+        cells = []
+        for method in METHODS:
+            row = by_method.get(method)
+            if row is None:
+                cells.append("–")
+                continue
+            seen = f" ({len(row.seeds)} seeds, {_budget(row.budget_steps)})"
+            if not row.finals:
+                cells.append(row.reported + seen)
+                continue
+            st = row_stats(row)
+            spread = "" if st["std"] is None else " ± " + number(st["std"], d)
+            cells.append(number(st["mean"], d) + spread + seen)
+        lines.append(f"| [{rows[0].env}]({link}) | " + " | ".join(cells) + " |")
+    return ("\n".join(lines) + "\n\nFinal return over fresh episodes after the budget, mean ± sample std over "
+            "seeds (ddof 1; \"ddof 0\" where only the reported figures were kept); each env's page gives the "
+            "median, IQM, interval, machine and command of every cell.\n")
+
+
+def summary_from_pages(pages: list, out) -> str:
+    """``summary_markdown`` of the results ``pages``, each linked relative to the page ``out``."""
+    here = Path(out).resolve().parent
+    return summary_markdown([(os.path.relpath(Path(p).resolve(), here), page_rows(p)) for p in pages])

@@ -66,7 +66,7 @@ def _versions() -> dict[str, str | None]:
 
 def git_commit() -> str | None:
     """The checkout's commit (``+dirty`` with uncommitted changes), ``None`` outside one."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # sottac_jax/runs/provenance.py -> the checkout
     if not (root / ".git").exists():
         return None
     try:
