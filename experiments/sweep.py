@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
           f"on {summary['devices']} device(s)")
     for e in summary["points"]:
         values = ", ".join(f"{k}={e[k]}" for k in grid)
-        mean = "diverged" if e["final_return_mean"] is None else f"{e['final_return_mean']:.1f} ± {e['final_return_std']:.1f}"
+        spread = "" if e["final_return_std"] is None else f" ± {e['final_return_std']:.1f}"
+        mean = "diverged" if e["final_return_mean"] is None else f"{e['final_return_mean']:.1f}{spread}"
         print(f"  {values}: final return {mean}" + (" (some seeds non-finite)" if e["status"] != "ok" else ""))
     print(f"  {compile_said(summary)}, run {summary['wall_s']:.1f} s, {summary['env_steps_per_s']:,.0f} env-steps/s "
           "(all lanes)")

@@ -72,11 +72,12 @@ def mean_curve_steps_to_threshold(rows: list[dict], seeds, threshold):
 
 
 def final_stats(values) -> dict:
-    """Mean, std (ddof 0), median, IQM (``stats.iqm``) and worst of a point's final returns."""
+    """Mean, sample std over seeds (``stats.std``, ddof 1; ``None`` for one seed), median, IQM
+    (``stats.iqm``) and worst of a point's final returns."""
     x = np.asarray([v for v in values if v is not None], float)
     if not x.size:
         return {"mean": None, "std": None, "median": None, "iqm": None, "worst": None}
-    return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
+    return {"mean": float(x.mean()), "std": stats.std(x), "median": float(np.median(x)),
             "iqm": stats.iqm(x), "worst": float(x.min())}
 
 

@@ -178,7 +178,7 @@ def plot_sweep(path: Path, config: TrainConfig, grid, entries, seeds):
             finals = [np.concatenate([_point_finals(e) for e in entries if e[name] == v] or [np.zeros(0)])
                       for v in values]
             mean = np.array([f.mean() if f.size else np.nan for f in finals])
-            std = np.array([f.std() if f.size else np.nan for f in finals])
+            std = np.array([f.std(ddof=1) if f.size > 1 else 0.0 for f in finals])
             ax.plot(xs, mean, "o-")
             ax.fill_between(xs, mean - std, mean + std, alpha=0.25)
             if numeric and min(values) > 0 and max(values) / min(values) >= 10 and np.isfinite(mean).any():
