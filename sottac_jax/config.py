@@ -28,6 +28,7 @@ import dataclasses
 import math
 from typing import Any
 
+from sottac_jax import envs
 from sottac_jax.actors.methods import METHODS, RULES, ActorConfig
 from sottac_jax.core.policies import validate_policy, validate_std
 
@@ -236,8 +237,6 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
-        from sottac_jax import envs
-
         spec = envs.get_spec(self.env)
         self.actor.validate()
         # Where the registry knows the actions are continuous; other envs are checked with their

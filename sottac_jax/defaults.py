@@ -7,6 +7,7 @@ tables in docs/results/ were produced with exactly these values (at the commits 
 
 from __future__ import annotations
 
+from sottac_jax import envs
 from sottac_jax.config import TrainConfig
 
 # Overrides of TrainConfig's field defaults, keyed by (env, method). Each one's comment names the
@@ -146,8 +147,6 @@ def default_overrides(env: str, method: str) -> dict:
     """The merged overrides for ``(env, method)``: the registry's ACGN2 Q shift,
     then the env's shared values, then the method's definition, then the
     (env, method) ones."""
-    from sottac_jax import envs
-
     out = {"q_baseline": envs.get_spec(env).q_baseline} if method == "acgn2" else {}
     out.update(ENV_DEFAULTS.get(env, {}))
     out.update(METHOD_DEFAULTS.get(method, {}))

@@ -19,6 +19,8 @@ import jax
 
 from sottac_jax.analysis import claims, compare
 from sottac_jax.runs import run_folder
+from sottac_jax.training.drivers import make_driver
+from sottac_jax.training.lanes import config_lanes
 
 
 def check(configs: dict[str, dict], out_dir: Path):
@@ -28,9 +30,6 @@ def check(configs: dict[str, dict], out_dir: Path):
 
 def policy_dim(config) -> int:
     """The number of policy parameters of ``config`` (one seed)."""
-    from sottac_jax.training.drivers import make_driver
-    from sottac_jax.training.lanes import config_lanes
-
     driver = make_driver(config)
     try:
         shapes = driver.state_shapes(config_lanes(config, [0, 1]))

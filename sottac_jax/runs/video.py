@@ -29,6 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sottac_jax import envs
+from sottac_jax.envs.brax_env import BraxEnv
+from sottac_jax.envs.gymnasium_env import GymnasiumEnv
+from sottac_jax.envs.gymnax_env import GymnaxEnv
 from sottac_jax.training import learner
 from sottac_jax.training.learner import LearnerSpec, PolicyView
 
@@ -136,11 +140,6 @@ def _brax_frames(env, states) -> list[np.ndarray]:
 
 def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.ndarray]:
     """The frames of one greedy episode of lane ``lane`` of a loaded checkpoint."""
-    from sottac_jax import envs
-    from sottac_jax.envs.brax_env import BraxEnv
-    from sottac_jax.envs.gymnasium_env import GymnasiumEnv
-    from sottac_jax.envs.gymnax_env import GymnaxEnv
-
     config = saved.config
     env = envs.get_spec(config.env).make()
     spec = LearnerSpec.from_config(config, env)
