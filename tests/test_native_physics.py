@@ -1,0 +1,145 @@
+"""Native MuJoCo physics (``sottac_jax.envs.native_physics``) against brax's MJX pipeline, and its own exactness.
+
+From the same state and controls, the native (C, float64) and MJX (XLA,
+float32) trajectories of brax's ``reacher`` and ``humanoid`` agree for the
+first 10 env steps; they part later (float32 against float64, then chaos once
+the humanoid falls). Measured here over 10 env steps, 3 envs, random controls
+(max |native − MJX| over the steps): humanoid qpos 2.2e-6 (step 10; 1.2e-6 at
+step 9), qvel 3e-4, xpos 4.1e-7, subtree_com 5.4e-7, cvel 1.4e-4; reacher
+qpos 1.8e-7, qvel 1.1e-6, xpos 1.2e-8, subtree_com 2.3e-8, cvel 7.2e-7. The
+tolerances are those with a margin of about 10× (``_TOL``).
+
+The native trajectory is also ``mj_step``'s, env by env, to 1e-10 (not bit
+for bit: ``rollout`` does not return the solver's warmstart, which native
+physics recovers from the last substep); saving and restoring the state
+continues bit for bit; envs stepped together are each stepped alone, bit for
+bit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from sottac_jax.envs import native_physics
+
+N_ENVS, N_STEPS = 3, 10
+# Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
+_TOL = {
+    "humanoid": {"qpos": 2e-5, "qvel": 3e-3, "xpos": 4e-6, "subtree_com": 5e-6, "cvel": 1.5e-3},
+    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "subtree_com": 2e-7, "cvel": 7e-6},
+}
+
+
+def _start(env_id, model, rng):
+    """Start states [N_ENVS, nq], [N_ENVS, nv] and controls [N_STEPS, N_ENVS, nu] inside the ctrl range."""
+    qpos = model.qpos0 + rng.uniform(-0.01, 0.01, (N_ENVS, model.nq))
+    qvel = rng.uniform(-0.01, 0.01, (N_ENVS, model.nv))
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    ctrl = rng.uniform(lo, hi, (N_STEPS, N_ENVS, model.nu)) * (0.5 if env_id == "humanoid" else 1.0)
+    return qpos, qvel, ctrl
+
+
+def _trajectories(env_id):
+    """One env's native and MJX trajectories from the same starts and controls."""
+    env = native_physics.brax_env(env_id)
+    model = native_physics.model_from_brax(env.sys)
+    qpos, qvel, ctrl = _start(env_id, model, np.random.default_rng(0))
+    init = jax.jit(jax.vmap(env.pipeline_init))
+    step = jax.jit(jax.vmap(env.pipeline_step))
+    ps = init(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+    mjx = []
+    for t in range(N_STEPS):
+        ps = step(ps, jnp.asarray(ctrl[t], jnp.float32))
+        mjx.append({k: np.asarray(getattr(ps, k), np.float64) for k in ("qpos", "qvel", "xpos", "subtree_com", "cvel")})
+    # The float32 start MJX stepped from, so that both begin at the same state.
+    qpos32, qvel32 = np.asarray(qpos, np.float32).astype(np.float64), np.asarray(qvel, np.float32).astype(np.float64)
+    with native_physics.NativePhysics(model, int(env._n_frames), N_ENVS, nthread=2) as phys:
+        phys.reset(qpos32, qvel32)
+        native = [phys.step(ctrl[t]) for t in range(N_STEPS)]
+    return dict(env_id=env_id, env=env, model=model, qpos=qpos32, qvel=qvel32, ctrl=ctrl, mjx=mjx, native=native)
+
+
+@pytest.fixture(scope="module", params=["reacher", "humanoid"])
+def case(request):
+    return _trajectories(request.param)
+
+
+def test_model_has_the_mjx_models_options(case):
+    assert native_physics.option_mismatches(case["model"], case["env"].sys) == []
+    if case["env_id"] == "humanoid":  # brax sets these on sys, not on sys.mj_model: copying them is the point
+        assert native_physics.option_mismatches(case["env"].sys.mj_model, case["env"].sys) != []
+
+
+def test_native_agrees_with_mjx_for_ten_env_steps(case):
+    tol = _TOL[case["env_id"]]
+    for t, (nat, mjx) in enumerate(zip(case["native"], case["mjx"])):
+        for name, bound in tol.items():
+            err = np.max(np.abs(nat[name] - mjx[name]))
+            assert err <= bound, f"{case['env_id']} step {t + 1}: |native - MJX| of {name} is {err:.3g} > {bound}"
+
+
+def test_native_is_mujocos_own_stepping(case):
+    """``mj_step`` with control held for the frame skip, env by env: the same trajectory and fields."""
+    model, fs = case["model"], int(case["env"]._n_frames)
+    for i in range(N_ENVS):
+        d = mujoco.MjData(model)
+        d.qpos[:], d.qvel[:] = case["qpos"][i], case["qvel"][i]
+        mujoco.mj_forward(model, d)
+        for t in range(N_STEPS):
+            d.ctrl[:] = case["ctrl"][t, i]
+            mujoco.mj_step(model, d, fs)
+            for name in ("qpos", "qvel", *native_physics.FIELDS):
+                np.testing.assert_allclose(case["native"][t][name][i], getattr(d, name), rtol=0, atol=1e-10,
+                                           err_msg=f"{name} at step {t + 1}, env {i}")
+
+
+def test_state_restored_continues_bit_for_bit(case):
+    model, fs = case["model"], int(case["env"]._n_frames)
+    ctrl = case["ctrl"]
+    with native_physics.NativePhysics(model, fs, N_ENVS, nthread=2) as phys:
+        phys.reset(case["qpos"], case["qvel"])
+        for t in range(4):
+            phys.step(ctrl[t])
+        saved = phys.get_state()
+        straight = [phys.step(ctrl[t]) for t in range(4, N_STEPS)]
+    with native_physics.NativePhysics(model, fs, N_ENVS, nthread=1) as other:  # a fresh object, one thread
+        other.set_state(saved)
+        resumed = [other.step(ctrl[t]) for t in range(4, N_STEPS)]
+    for a, b in zip(straight, resumed):
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_envs_stepped_together_equal_each_alone(case):
+    model, fs = case["model"], int(case["env"]._n_frames)
+    for i in range(N_ENVS):
+        with native_physics.NativePhysics(model, fs, 1) as alone:
+            alone.reset(case["qpos"][i:i + 1], case["qvel"][i:i + 1])
+            for t in range(N_STEPS):
+                out = alone.step(case["ctrl"][t, i:i + 1])
+                for name in out:
+                    np.testing.assert_array_equal(out[name][0], case["native"][t][name][i], err_msg=f"{name} env {i}")
+
+
+def test_partial_reset_and_bad_inputs():
+    model = native_physics.model_from_brax(native_physics.brax_env("reacher").sys)
+    with native_physics.NativePhysics(model, 2, 2) as phys:
+        with pytest.raises(RuntimeError, match="step before reset"):
+            phys.step(np.zeros((2, model.nu)))
+        with pytest.raises(ValueError, match="first reset must reset every env"):
+            phys.reset(np.zeros((2, model.nq)), np.zeros((2, model.nv)), env_mask=[True, False])
+        phys.reset(np.tile(model.qpos0, (2, 1)), np.zeros((2, model.nv)))
+        phys.step(np.ones((2, model.nu)))
+        moved = phys.get_state()
+        phys.reset(np.tile(model.qpos0, (2, 1)), np.zeros((2, model.nv)), env_mask=[False, True])
+        now = phys.get_state()
+        np.testing.assert_array_equal(now[0], moved[0])
+        assert now[1, 0] == 0.0 and not np.array_equal(now[1], moved[1])  # time 0 again, state reset
+        with pytest.raises(ValueError, match=r"ctrl must have shape \[num_envs, 2\]"):
+            phys.step(np.zeros((3, model.nu)))
+    with pytest.raises(ValueError, match="no port of brax env 'ant'"):
+        native_physics.brax_env("ant")
