@@ -4,9 +4,10 @@ From the same state and controls, the native (C, float64) and MJX (XLA,
 float32) trajectories of brax's ``reacher`` and ``humanoid`` agree for the
 first 10 env steps; they part later (float32 against float64, then chaos once
 the humanoid falls). Measured here over 10 env steps, 3 envs, random controls
-(max |native − MJX| over the steps): humanoid qpos 2.2e-6 (step 10; 1.2e-6 at
-step 9), qvel 3e-4, xpos 4.1e-7, subtree_com 5.4e-7, cvel 1.4e-4; reacher
-qpos 1.8e-7, qvel 1.1e-6, xpos 1.2e-8, subtree_com 2.3e-8, cvel 7.2e-7. The
+(max |native − MJX| over the steps; humanoid, then reacher): qpos 2.2e-6
+(1.2e-6 at step 9), 1.8e-7; qvel 3e-4, 1.1e-6; xpos 4.1e-7, 1.2e-8; xquat
+5.7e-7, 7.9e-8; xvel 2.2e-5, 6e-8; xang 1.4e-4, 7.2e-7; subtree_com 5.4e-7,
+2.3e-8; actuator_force 7.4e-9, 2.9e-8. The
 tolerances are those with a margin of about 10× (``_TOL``).
 
 The native trajectory is also ``mj_step``'s, env by env, to 1e-10 (not bit
@@ -29,8 +30,10 @@ from sottac_jax.envs import native_physics
 N_ENVS, N_STEPS = 3, 10
 # Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
 _TOL = {
-    "humanoid": {"qpos": 2e-5, "qvel": 3e-3, "xpos": 4e-6, "subtree_com": 5e-6, "cvel": 1.5e-3},
-    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "subtree_com": 2e-7, "cvel": 7e-6},
+    "humanoid": {"qpos": 2e-5, "qvel": 3e-3, "xpos": 4e-6, "xquat": 6e-6, "xvel": 2e-4, "xang": 1.5e-3,
+                 "subtree_com": 5e-6, "actuator_force": 1e-7},
+    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "xquat": 8e-7, "xvel": 6e-7, "xang": 7e-6,
+                "subtree_com": 2e-7, "actuator_force": 3e-7},
 }
 
 
@@ -43,10 +46,23 @@ def _start(env_id, model, rng):
     return qpos, qvel, ctrl
 
 
+def _brax_fields(ps):
+    """brax's MJX pipeline state [B, ...] under native physics' field names, float64."""
+    fields = dict(qpos=ps.q, qvel=ps.qd, xpos=ps.x.pos, xquat=ps.x.rot, xvel=ps.xd.vel, xang=ps.xd.ang,
+                  subtree_com=ps.subtree_com[:, 1:], actuator_force=ps.actuator_force)
+    return {k: np.asarray(v, np.float64) for k, v in fields.items()}
+
+
+def _mujoco_fields(d):
+    """An ``MjData``'s fields under native physics' names (bodies but the world)."""
+    return dict(qpos=d.qpos, qvel=d.qvel, xpos=d.xpos[1:], xquat=d.xquat[1:], subtree_com=d.subtree_com[1:],
+                actuator_force=d.actuator_force)
+
+
 def _trajectories(env_id):
     """One env's native and MJX trajectories from the same starts and controls."""
     env = native_physics.brax_env(env_id)
-    model = native_physics.model_from_brax(env.sys)
+    model = native_physics.model_with_sensors(env_id, env.sys)
     qpos, qvel, ctrl = _start(env_id, model, np.random.default_rng(0))
     init = jax.jit(jax.vmap(env.pipeline_init))
     step = jax.jit(jax.vmap(env.pipeline_step))
@@ -54,7 +70,7 @@ def _trajectories(env_id):
     mjx = []
     for t in range(N_STEPS):
         ps = step(ps, jnp.asarray(ctrl[t], jnp.float32))
-        mjx.append({k: np.asarray(getattr(ps, k), np.float64) for k in ("qpos", "qvel", "xpos", "subtree_com", "cvel")})
+        mjx.append(_brax_fields(ps))
     # The float32 start MJX stepped from, so that both begin at the same state.
     qpos32, qvel32 = np.asarray(qpos, np.float32).astype(np.float64), np.asarray(qvel, np.float32).astype(np.float64)
     with native_physics.NativePhysics(model, int(env._n_frames), N_ENVS, nthread=2) as phys:
@@ -92,9 +108,22 @@ def test_native_is_mujocos_own_stepping(case):
         for t in range(N_STEPS):
             d.ctrl[:] = case["ctrl"][t, i]
             mujoco.mj_step(model, d, fs)
-            for name in ("qpos", "qvel", *native_physics.FIELDS):
-                np.testing.assert_allclose(case["native"][t][name][i], getattr(d, name), rtol=0, atol=1e-10,
+            for name, value in _mujoco_fields(d).items():
+                np.testing.assert_allclose(case["native"][t][name][i], value, rtol=0, atol=1e-10,
                                            err_msg=f"{name} at step {t + 1}, env {i}")
+
+
+def test_sensors_change_nothing_in_the_dynamics(case):
+    """The model with the fields' sensors steps bit for bit as brax's model without them."""
+    plain = native_physics.model_from_brax(case["env"].sys)
+    assert plain.nsensordata == 0 and case["model"].nsensordata > 0
+    with native_physics.NativePhysics(plain, int(case["env"]._n_frames), N_ENVS, nthread=2) as phys:
+        phys.reset(case["qpos"], case["qvel"])
+        for t in range(N_STEPS):
+            out = phys.step(case["ctrl"][t])
+            assert set(out) == {"qpos", "qvel"}
+            for name in out:
+                np.testing.assert_array_equal(out[name], case["native"][t][name], err_msg=name)
 
 
 def test_state_restored_continues_bit_for_bit(case):
@@ -126,8 +155,8 @@ def test_envs_stepped_together_equal_each_alone(case):
 
 
 def test_partial_reset_and_bad_inputs():
-    model = native_physics.model_from_brax(native_physics.brax_env("reacher").sys)
-    with native_physics.NativePhysics(model, 2, 2) as phys:
+    with native_physics.NativePhysics.make("reacher", 2) as phys:
+        model = phys.model
         with pytest.raises(RuntimeError, match="step before reset"):
             phys.step(np.zeros((2, model.nu)))
         with pytest.raises(ValueError, match="first reset must reset every env"):

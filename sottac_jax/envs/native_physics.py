@@ -21,32 +21,46 @@ the trajectory is ``mj_step``'s to ~1e-13, not bit for bit (measured in the
 tests). ``get_state``/``set_state`` save and restore it exactly.
 
 The fields ``step`` returns follow brax's MJX pipeline state: ``qpos``,
-``qvel`` after the env step, and the kinematic fields (``xpos``, ``xquat``,
-``cvel``, ``cinert``, ``subtree_com``, ``qfrc_actuator``) of the state before
-its last substep (``mjx.step`` is forward-then-integrate, and brax reads
-``data.xpos`` after it). They are recomputed per env from that state by
-MuJoCo's position/velocity stages without collision or solver
-(``mj_kinematics``, ``mj_comPos``, ``mj_comVel``, ``mj_transmission``,
-``mj_fwdActuation``), in Python threads over the envs (each call releases the
-GIL); ``reset`` gives them for the reset state itself, after ``mj_forward``,
-as brax's ``pipeline_init`` does.
+``qvel`` after the env step, and the kinematic fields of the state before its
+last substep (``mjx.step`` is forward-then-integrate, and brax reads
+``data.xpos`` after it): per body but the world, as brax's ``x`` and ``xd``,
+``xpos``, ``xquat``, ``xvel`` and ``xang`` (the body origin's linear and the
+body's angular velocity, world frame: brax's ``xd.vel``, ``xd.ang``) and
+``subtree_com``; and ``actuator_force`` [B, nu]. They come out of the same C
+call as MuJoCo sensors (``framepos``, ``framequat``, ``framelinvel``,
+``frameangvel``, ``subtreecom``, ``actuatorfrc``) added to the model, which
+MuJoCo evaluates in each substep's forward pass before integrating: the
+sensors of the last substep are those fields, at no cost beyond the sensors'
+own. Sensors change nothing in the dynamics (tested bit for bit against the
+model without them). ``reset`` gives the fields of the reset state itself,
+after ``mj_forward``, as brax's ``pipeline_init`` does.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
+from xml.etree import ElementTree
 
 import mujoco
 import mujoco.rollout
 import numpy as np
+from etils import epath
 
 from sottac_jax.envs.brax_env import _import_brax
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CTRL = mujoco.mjtState.mjSTATE_CTRL.value
-# Kinematic fields a task may read, each [B, ...] float64 (see the module docstring).
-FIELDS = ("xpos", "xquat", "cvel", "cinert", "subtree_com", "qfrc_actuator")
+_S = mujoco.mjtSensor
+# The fields a task reads besides qpos and qvel, each [B, nbody - 1, width] (world excluded), and the
+# sensor that gives each (see the module docstring); then actuator_force [B, nu].
+BODY_FIELDS = {
+    "xpos": (_S.mjSENS_FRAMEPOS, 3),
+    "xquat": (_S.mjSENS_FRAMEQUAT, 4),
+    "xvel": (_S.mjSENS_FRAMELINVEL, 3),
+    "xang": (_S.mjSENS_FRAMEANGVEL, 3),
+    "subtree_com": (_S.mjSENS_SUBTREECOM, 3),
+}
+FIELDS = (*BODY_FIELDS, "actuator_force")
 # brax envs ported to native physics: the MJX model's options are copied exactly.
 NATIVE_ENVS = ("reacher", "humanoid")
 
@@ -60,9 +74,7 @@ def _options(brax_sys) -> dict:
     return out
 
 
-def model_from_brax(brax_sys) -> mujoco.MjModel:
-    """A copy of ``brax_sys.mj_model`` with every solver option of ``brax_sys.opt`` set on it."""
-    mj = brax_sys.mj_model.__copy__()
+def _set_options(mj: mujoco.MjModel, brax_sys) -> mujoco.MjModel:
     for name, value in _options(brax_sys).items():
         current = getattr(mj.opt, name)
         if isinstance(current, np.ndarray):
@@ -70,6 +82,36 @@ def model_from_brax(brax_sys) -> mujoco.MjModel:
         else:
             setattr(mj.opt, name, type(current)(int(value) if isinstance(current, int) else float(value)))
     return mj
+
+
+def model_from_brax(brax_sys) -> mujoco.MjModel:
+    """A copy of ``brax_sys.mj_model`` with every solver option of ``brax_sys.opt`` set on it."""
+    return _set_options(brax_sys.mj_model.__copy__(), brax_sys)
+
+
+def model_with_sensors(env_id: str, brax_sys) -> mujoco.MjModel:
+    """``model_from_brax`` with the sensors of ``FIELDS`` appended: the MJCF of brax's env, its bodies
+    fused as ``brax.io.mjcf.load_mjmodel`` fuses them, through ``MjSpec``."""
+    from brax.io import mjcf
+
+    elem = ElementTree.fromstring((epath.resource_path("brax") / f"envs/assets/{env_id}.xml").read_text())
+    mjcf._fuse_bodies(elem)
+    spec = mujoco.MjSpec.from_string(ElementTree.tostring(elem, encoding="unicode"))
+    bodies = [b.name for b in spec.bodies][1:]
+    for name, (kind, _) in BODY_FIELDS.items():
+        for body in bodies:
+            obj = mujoco.mjtObj.mjOBJ_BODY if kind == _S.mjSENS_SUBTREECOM else mujoco.mjtObj.mjOBJ_XBODY
+            spec.add_sensor(name=f"native_{name}_{body}", type=kind, objtype=obj, objname=body)
+    for k, act in enumerate(spec.actuators):
+        act.name = act.name or f"native_actuator_{k}"  # a sensor names its actuator; reacher's have no names
+        spec.add_sensor(name=f"native_actuator_force_{act.name}", type=_S.mjSENS_ACTUATORFRC,
+                        objtype=mujoco.mjtObj.mjOBJ_ACTUATOR, objname=act.name)
+    mj = spec.compile()
+    base = brax_sys.mj_model
+    if (mj.nbody, mj.nq, mj.nv, mj.nu, mj.ngeom) != (base.nbody, base.nq, base.nv, base.nu, base.ngeom):
+        raise RuntimeError(f"rebuilding brax's {env_id} model gave a different model (bodies, dofs, actuators or "
+                           "geoms differ from sys.mj_model): brax's MJCF loading changed")
+    return _set_options(mj, brax_sys)
 
 
 def option_mismatches(mj: mujoco.MjModel, brax_sys) -> list[str]:
@@ -92,9 +134,10 @@ def brax_env(env_id: str):
 class NativePhysics:
     """``B`` envs of one MjModel stepped together by ``mujoco.rollout`` (see the module docstring).
 
-    ``nthread`` C threads step the physics (0 or 1: the calling thread) and
-    as many Python threads recompute the kinematic fields. Call ``close``
-    (or use it as a context manager) to stop the thread pools.
+    ``model`` must carry the sensors of ``FIELDS`` (``model_with_sensors``)
+    for ``step`` to return them; without, ``step`` returns qpos and qvel
+    only. ``nthread`` C threads step the envs (0 or 1: the calling thread).
+    Call ``close`` (or use it as a context manager) to stop the thread pool.
     """
 
     def __init__(self, model: mujoco.MjModel, frame_skip: int, num_envs: int, nthread: int = 1):
@@ -107,10 +150,6 @@ class NativePhysics:
         if model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
             raise ValueError("native physics recovers the solver warmstart from an Euler step; the model's integrator "
                              f"is {mujoco.mjtIntegrator(model.opt.integrator).name}, only mjINT_EULER is supported")
-        if np.any(model.actuator_gaintype != mujoco.mjtGain.mjGAIN_FIXED) or np.any(
-                model.actuator_biastype != mujoco.mjtBias.mjBIAS_NONE):
-            raise ValueError("native physics computes qfrc_actuator without the velocity stage: only actuators with "
-                             "fixed gain and no bias (motors) are supported")
         self.model = model
         self.frame_skip = frame_skip
         self.num_envs = num_envs
@@ -119,26 +158,41 @@ class NativePhysics:
         self._rollout = mujoco.rollout.Rollout(nthread=nthread if nthread > 1 else 0)
         self._scratch = [mujoco.MjData(model) for _ in range(self.nthread)]  # the rollout's per-thread data
         self._models = [model] * num_envs
-        self._data = [mujoco.MjData(model) for _ in range(num_envs)]  # one per env, for the kinematic fields
-        self._pool = concurrent.futures.ThreadPoolExecutor(self.nthread) if self.nthread > 1 else None
+        self._data = mujoco.MjData(model)  # for resets
         self._state = np.zeros((num_envs, self.nstate))
         self._warm = np.zeros((num_envs, model.nv))
         self._ctrl = np.zeros((num_envs, frame_skip, model.nu))
         self._out = np.zeros((num_envs, frame_skip, self.nstate))
         self._sensors = np.zeros((num_envs, frame_skip, model.nsensordata))
+        self._last_sensors = np.zeros((num_envs, model.nsensordata))
         self._qvel = slice(1 + model.nq, 1 + model.nq + model.nv)  # FULLPHYSICS order: time, qpos, qvel, ...
+        self._layout = self._sensor_layout(model)
         self._reset_done = False
+
+    @staticmethod
+    def _sensor_layout(model) -> dict[str, tuple[slice, tuple[int, ...]]]:
+        """Where each field lies in ``sensordata`` (empty when the model lacks the native sensors)."""
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SENSOR, i) or "" for i in range(model.nsensor)]
+        nb = model.nbody - 1
+        layout, widths = {}, {name: width for name, (_, width) in BODY_FIELDS.items()}
+        widths["actuator_force"] = 1
+        for name, width in widths.items():
+            ids = [i for i, n in enumerate(names) if n.startswith(f"native_{name}_")]
+            if not ids:
+                return {}
+            start = int(model.sensor_adr[ids[0]])
+            count = nb if name in BODY_FIELDS else model.nu
+            layout[name] = (slice(start, start + count * width), (count, width) if name in BODY_FIELDS else (count,))
+        return layout
 
     @classmethod
     def make(cls, env_id: str, num_envs: int, nthread: int = 1) -> "NativePhysics":
-        """The physics of brax's MJX env ``env_id`` (model, solver options, frame skip)."""
+        """The physics of brax's MJX env ``env_id`` (model, solver options, frame skip), with ``FIELDS``."""
         env = brax_env(env_id)
-        return cls(model_from_brax(env.sys), int(env._n_frames), num_envs, nthread)
+        return cls(model_with_sensors(env_id, env.sys), int(env._n_frames), num_envs, nthread)
 
     def close(self) -> None:
         self._rollout.close()
-        if self._pool is not None:
-            self._pool.shutdown()
 
     def __enter__(self):
         return self
@@ -146,19 +200,10 @@ class NativePhysics:
     def __exit__(self, *exc):
         self.close()
 
-    def _each_env(self, fn) -> None:
-        """``fn(i)`` for every env, split over the Python threads (MuJoCo's calls release the GIL)."""
-        if self._pool is None:
-            for i in range(self.num_envs):
-                fn(i)
-            return
-        chunks = np.array_split(np.arange(self.num_envs), self.nthread)
-        list(self._pool.map(lambda idx: [fn(int(i)) for i in idx], chunks))
-
     def _fields(self) -> dict[str, np.ndarray]:
-        out = {name: np.stack([getattr(d, name) for d in self._data]) for name in FIELDS}
-        out["qpos"] = self._state[:, 1:1 + self.model.nq].copy()
-        out["qvel"] = self._state[:, self._qvel].copy()
+        out = {"qpos": self._state[:, 1:1 + self.model.nq].copy(), "qvel": self._state[:, self._qvel].copy()}
+        for name, (where, shape) in self._layout.items():
+            out[name] = self._last_sensors[:, where].reshape(self.num_envs, *shape).copy()
         return out
 
     def _check(self, name: str, x, width: int) -> np.ndarray:
@@ -177,20 +222,15 @@ class NativePhysics:
             raise ValueError(f"env_mask must have shape [num_envs] = ({self.num_envs},), got {mask.shape}")
         if not (self._reset_done or mask.all()):
             raise ValueError("the first reset must reset every env (env_mask all true or None)")
-        m = self.model
-
-        def one(i):
-            if not mask[i]:
-                return
-            d = self._data[i]
+        m, d = self.model, self._data
+        for i in np.flatnonzero(mask):
             mujoco.mj_resetData(m, d)
             d.qpos[:] = qpos[i]
             d.qvel[:] = qvel[i]
             mujoco.mj_forward(m, d)
             mujoco.mj_getState(m, d, self._state[i], _FULL)
+            self._last_sensors[i] = d.sensordata
             self._warm[i] = 0.0
-
-        self._each_env(one)
         self._reset_done = True
         return self._fields()
 
@@ -199,7 +239,7 @@ class NativePhysics:
 
         Returns ``qpos [B, nq]``, ``qvel [B, nv]`` after the step and the
         kinematic fields of the state before its last substep (brax's MJX
-        pipeline state), all float64.
+        pipeline state; where the model has the sensors of ``FIELDS``), all float64.
         """
         if not self._reset_done:
             raise RuntimeError("step before reset: call reset(qpos, qvel) first")
@@ -208,23 +248,11 @@ class NativePhysics:
         self._rollout.rollout(self._models, self._scratch, self._state, self._ctrl, control_spec=_CTRL,
                               skip_checks=True, nstep=self.frame_skip, initial_warmstart=self._warm,
                               state=self._out, sensordata=self._sensors)
-        m, h = self.model, self.model.opt.timestep
-        # State before the last substep: the initial state when frame_skip is 1.
-        before = self._out[:, -2] if self.frame_skip > 1 else self._state.copy()
-        self._warm[:] = (self._out[:, -1, self._qvel] - before[:, self._qvel]) / h
+        # Euler: qvel_K = qvel_{K-1} + h qacc_{K-1}, and qacc is the next step's warmstart (see the docstring).
+        before = self._out[:, -2, self._qvel] if self.frame_skip > 1 else self._state[:, self._qvel]
+        self._warm[:] = (self._out[:, -1, self._qvel] - before) / self.model.opt.timestep
         self._state[:] = self._out[:, -1]
-
-        def one(i):
-            d = self._data[i]
-            mujoco.mj_setState(m, d, before[i], _FULL)
-            d.ctrl[:] = ctrl[i]
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_transmission(m, d)
-            mujoco.mj_comVel(m, d)
-            mujoco.mj_fwdActuation(m, d)
-
-        self._each_env(one)
+        self._last_sensors[:] = self._sensors[:, -1]
         return self._fields()
 
     def get_state(self) -> np.ndarray:
@@ -236,7 +264,7 @@ class NativePhysics:
     def set_state(self, state) -> None:
         """Restore what ``get_state`` returned: the next ``step`` is bit for bit the saved run's.
 
-        The kinematic fields are not part of the state: ``step`` recomputes them.
+        The kinematic fields are not part of the state: ``step`` returns them again.
         """
         state = self._check("state", state, self.nstate + self.model.nv)
         self._state[:] = state[:, :self.nstate]
@@ -244,4 +272,5 @@ class NativePhysics:
         self._reset_done = True
 
 
-__all__ = ["FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "model_from_brax", "option_mismatches"]
+__all__ = ["BODY_FIELDS", "FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "model_from_brax",
+           "model_with_sensors", "option_mismatches"]
