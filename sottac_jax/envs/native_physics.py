@@ -17,8 +17,8 @@ The state of env ``i`` is MuJoCo's full physics state
 ``qvel' = qvel + h·qacc``). ``rollout`` takes the warmstart in but does not
 hand it back, so it is recovered from the last substep as
 ``(qvel_K - qvel_{K-1}) / h``: equal to MuJoCo's ``qacc`` up to rounding, so
-the trajectory is ``mj_step``'s to ~1e-13, not bit for bit (measured in the
-tests). ``get_state``/``set_state`` save and restore it exactly.
+the trajectory is ``mj_step``'s to ~1e-12 over 10 env steps, not bit for bit
+(tested to 1e-10). ``get_state``/``set_state`` save and restore it exactly.
 
 The fields ``step`` returns follow brax's MJX pipeline state: ``qpos``,
 ``qvel`` after the env step, and the kinematic fields of the state before its
@@ -30,8 +30,8 @@ body's angular velocity, world frame: brax's ``xd.vel``, ``xd.ang``) and
 call as MuJoCo sensors (``framepos``, ``framequat``, ``framelinvel``,
 ``frameangvel``, ``subtreecom``, ``actuatorfrc``) added to the model, which
 MuJoCo evaluates in each substep's forward pass before integrating: the
-sensors of the last substep are those fields, at no cost beyond the sensors'
-own. Sensors change nothing in the dynamics (tested bit for bit against the
+sensors of the last substep are those fields, for about a tenth of the step's
+time (``experiments.bench_physics``'s ``no sensors`` rows). Sensors change nothing in the dynamics (tested bit for bit against the
 model without them). ``reset`` gives the fields of the reset state itself,
 after ``mj_forward``, as brax's ``pipeline_init`` does.
 """
