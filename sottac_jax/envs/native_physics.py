@@ -32,8 +32,9 @@ call as MuJoCo sensors (``framepos``, ``framequat``, ``framelinvel``,
 MuJoCo evaluates in each substep's forward pass before integrating: the
 sensors of the last substep are those fields, for about a tenth of the step's
 time (``experiments.bench_physics``'s ``no sensors`` rows). Sensors change
-nothing in the dynamics (tested bit for bit against the model without them). ``reset`` gives the fields of the reset state itself,
-after ``mj_forward``, as brax's ``pipeline_init`` does.
+nothing in the dynamics (tested bit for bit against the model without them).
+``reset`` gives the fields of the reset state itself, after ``mj_forward``, as
+brax's ``pipeline_init`` does.
 """
 
 from __future__ import annotations
