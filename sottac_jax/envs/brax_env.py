@@ -33,7 +33,7 @@ warnings.filterwarnings(
 )
 
 
-def _import_brax():
+def import_brax():
     """``brax.envs``, imported without the lines of ``_NOISE`` (everything else is printed)."""
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -45,7 +45,7 @@ def _import_brax():
 
 
 def _brax_names() -> list[str]:
-    brax_envs = _import_brax()
+    brax_envs = import_brax()
 
     return sorted(brax_envs._envs)  # the registry get_environment reads (brax 0.14)
 
@@ -86,7 +86,7 @@ class BraxEnv:
 
     @classmethod
     def make(cls, env_id: str, name: str | None = None, episode_length: int = 1000) -> "BraxEnv":
-        brax_envs = _import_brax()
+        brax_envs = import_brax()
         from brax.envs.wrappers import training
 
         names = _brax_names()

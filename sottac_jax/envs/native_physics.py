@@ -47,7 +47,7 @@ import mujoco.rollout
 import numpy as np
 from etils import epath
 
-from sottac_jax.envs.brax_env import _import_brax
+from sottac_jax.envs.brax_env import import_brax
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CTRL = mujoco.mjtState.mjSTATE_CTRL.value
@@ -129,7 +129,7 @@ def brax_env(env_id: str):
     """brax's MJX env ``env_id`` (unwrapped), the definition native physics follows."""
     if env_id not in NATIVE_ENVS:
         raise ValueError(f"native physics has no port of brax env {env_id!r}; ported: {', '.join(NATIVE_ENVS)}")
-    return _import_brax().get_environment(env_id, backend="mjx")
+    return import_brax().get_environment(env_id, backend="mjx")
 
 
 class NativePhysics:
