@@ -1,0 +1,168 @@
+"""brax's tasks written once (``sottac_jax.envs.tasks``) against brax's own env, on the same physics state.
+
+brax's ``reacher`` and ``humanoid`` (mjx backend, under the ``EpisodeWrapper``
+this project uses) are reset from a few keys and stepped with random actions
+in one compiled program; from the pipeline states it went through, the task
+functions, run with ``numpy`` on the states converted to numpy and with
+``jax.numpy`` under ``jit``, give brax's observation, reward, reward terms,
+done and truncation, and ``reset_noise`` its reset ``qpos``/``qvel``, to
+float32 tolerance. The same check of a task with a term left out must fail.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("brax")
+pytest.importorskip("mujoco.mjx")
+
+from sottac_jax.envs import tasks  # noqa: E402
+from sottac_jax.envs.brax_env import BraxEnv  # noqa: E402
+
+# the project's episode lengths; env 0 starts its episode at step 0 (random actions make the humanoid fall
+# within ~25 steps: termination is seen), envs 1 and 2 a few steps before the time limit (truncation is)
+CASES = {"reacher": dict(horizon=6, episode_length=50), "humanoid": dict(horizon=40, episode_length=1000)}
+STEPS_BEFORE_LIMIT = (None, 3, 1)
+N_ENVS = len(STEPS_BEFORE_LIMIT)
+RTOL, ATOL = 2e-5, 2e-5
+
+
+def _rollout(env, horizon: int):
+    """``keys [N, 2], actions [N, T, nu], steps [N] -> (states [N, T + 1, ...])``: reset, counted as
+    ``steps`` into its episode, then ``T`` steps."""
+
+    def one(key, actions, steps):
+        first = env.reset(key)
+        first.info["steps"] = steps.astype(first.info["steps"].dtype)
+
+        def body(state, action):
+            state = env.step(state, action)
+            return state, state
+
+        _, states = jax.lax.scan(body, first, actions)
+        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
+
+    return jax.jit(jax.vmap(one))
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def brax_run(request):
+    name = request.param
+    case = CASES[name]
+    adapter = BraxEnv.make(name, episode_length=case["episode_length"])
+    keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
+    dim = adapter.action_space.action_dim
+    actions = jax.random.uniform(jax.random.PRNGKey(8), (N_ENVS, case["horizon"], dim), minval=-1.0, maxval=1.0)
+    length = case["episode_length"]
+    steps0 = np.array([0 if s is None else length - s for s in STEPS_BEFORE_LIMIT])
+    states = _rollout(adapter.env, case["horizon"])(keys, actions, jnp.asarray(steps0))
+    _, task = tasks.load_model(name)
+    steps = steps0[:, None] + np.arange(1, case["horizon"] + 1)  # [N, T]: of each step, in its episode
+    return dict(name=name, adapter=adapter, task=task, keys=keys, actions=actions, states=states, steps=steps,
+                **case)
+
+
+def _recompute(xp, task, d, actions, steps, episode_length):
+    """The task's view of a trajectory: ``d`` holds fields ``[N, T + 1, ...]``."""
+    before = {k: v[:, :-1] for k, v in d.items()}
+    after = {k: v[:, 1:] for k, v in d.items()}
+    reward, metrics = task.reward(xp, before, after, actions)
+    terminated = task.terminated(xp, after)
+    return dict(obs=task.observation(xp, d), reward=reward, metrics=metrics, terminated=terminated,
+                truncated=tasks.truncated(xp, steps, terminated, episode_length))
+
+
+def _both(task, run):
+    """``{"numpy": ..., "jax": ...}`` recomputations of ``run``'s trajectory by ``task``."""
+    d = tasks.fields(task, run["states"].pipeline_state)
+    steps = jnp.asarray(run["steps"])
+    length = run["episode_length"]
+    as_np = jax.tree.map(np.asarray, (d, run["actions"], steps))
+    jitted = jax.jit(lambda d, a, s: _recompute(jnp, task, d, a, s, length))
+    return {"numpy": _recompute(np, task, *as_np, length), "jax": jitted(d, run["actions"], steps)}
+
+
+def _mismatches(task, run) -> list[str]:
+    """What of brax's step and reset ``task``'s functions do not reproduce (empty: all of it)."""
+    states = run["states"]
+    info = states.info
+    # past its time limit an episode is reset by the adapter; brax's wrapper would go on (and flag
+    # reacher's truncation every other step): done and truncation are compared up to the limit
+    within = run["steps"] <= run["episode_length"]
+    brax_done = (np.asarray(states.done[:, 1:]) > 0)[within]
+    brax_truncated = (np.asarray(info["truncation"][:, 1:]) > 0)[within]
+    found = []
+
+    def check(what, got, want):
+        got, want = np.asarray(got), np.asarray(want)
+        if got.shape != want.shape:
+            found.append(f"{what}: shape {got.shape}, brax {want.shape}")
+        elif not np.allclose(got, want, rtol=RTOL, atol=ATOL):
+            err = np.max(np.abs(got.astype(np.float64) - want))
+            found.append(f"{what}: max |error| {err:.3g}")
+
+    for lib, out in _both(task, run).items():
+        check(f"{lib} obs", out["obs"], states.obs)
+        check(f"{lib} reward", out["reward"], states.reward[:, 1:])
+        for metric in task.metric_names:
+            check(f"{lib} metric {metric}", out["metrics"][metric], states.metrics[metric][:, 1:])
+        check(f"{lib} truncated", np.asarray(out["truncated"])[within], brax_truncated)
+        check(f"{lib} done", np.asarray(out["terminated"] | out["truncated"])[within], brax_done)
+    for lib, xp in (("numpy", np), ("jax", jnp)):
+        u = jax.vmap(task.jax_reset_uniforms)(run["keys"])
+        if xp is np:
+            u = jax.tree.map(np.asarray, u)
+        qpos, qvel = task.reset_noise(xp, u)
+        check(f"{lib} reset qpos", qpos, states.pipeline_state.qpos[:, 0])
+        check(f"{lib} reset qvel", qvel, states.pipeline_state.qvel[:, 0])
+    return found
+
+
+def test_tasks_reproduce_brax(brax_run):
+    task, run = brax_run["task"], brax_run
+    assert task.fields and set(task.metric_names) == set(run["states"].metrics)
+    assert run["states"].obs.shape[-1] == run["adapter"].obs_dim
+    assert _mismatches(task, run) == []
+    within = run["steps"] <= run["episode_length"]
+    truncated = (np.asarray(run["states"].info["truncation"][:, 1:]) > 0) & within
+    done = (np.asarray(run["states"].done[:, 1:]) > 0) & within
+    assert truncated.any(), "the trajectory must reach the time limit to check truncation"
+    if run["name"] == "humanoid":
+        assert (done & ~truncated).any(), "the trajectory must fall to check termination"
+
+
+@pytest.mark.parametrize("mistake", ["drop ctrl cost", "reset noise x2"])
+def test_tasks_check_can_fail(brax_run, mistake):
+    """A task with one term wrong is caught by the same comparison."""
+    task = brax_run["task"]
+    if mistake == "drop ctrl cost":
+        wrong = dataclasses.replace(task, ctrl_cost_weight=0.0)
+        expect = "reward"
+    else:
+        noise = "reset_noise_scale" if isinstance(task, tasks.Humanoid) else "qpos_noise"
+        wrong = dataclasses.replace(task, **{noise: 2 * getattr(task, noise)})
+        expect = "reset qpos"
+    found = _mismatches(wrong, brax_run)
+    assert any(expect in f for f in found), found
+
+
+def test_model_has_brax_options(brax_run):
+    """``load_model`` gives the MuJoCo model brax's mjx env steps (solver options, timestep)."""
+    model, task = tasks.load_model(brax_run["name"])
+    sys = brax_run["adapter"].env.unwrapped.sys
+    compared = []
+    for option in dataclasses.fields(sys.opt):
+        if hasattr(model.opt, option.name):
+            want = np.asarray(getattr(sys.opt, option.name), dtype=np.float64)
+            got = np.asarray(getattr(model.opt, option.name), dtype=np.float64)
+            np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=option.name)
+            compared.append(option.name)
+    assert {"timestep", "solver", "iterations", "ls_iterations", "disableflags"} <= set(compared), compared
+    assert task.dt == pytest.approx(float(brax_run["adapter"].env.unwrapped.dt))
+    assert task.n_frames == brax_run["adapter"].env.unwrapped._n_frames
+    np.testing.assert_allclose(task.init_qpos, np.asarray(sys.init_q), rtol=1e-6)
