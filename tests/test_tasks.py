@@ -52,7 +52,11 @@ def _rollout(env, horizon: int):
 
 @pytest.fixture(scope="module", params=list(CASES))
 def brax_run(request):
-    name = request.param
+    return _brax_run(request.param)
+
+
+def _brax_run(name: str) -> dict:
+    """brax's env ``name`` reset from ``N_ENVS`` keys and stepped with random actions, all its states kept."""
     case = CASES[name]
     adapter = BraxEnv.make(name, episode_length=case["episode_length"])
     keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
@@ -166,3 +170,37 @@ def test_model_has_brax_options(brax_run):
     assert task.dt == pytest.approx(float(brax_run["adapter"].env.unwrapped.dt))
     assert task.n_frames == brax_run["adapter"].env.unwrapped._n_frames
     np.testing.assert_allclose(task.init_qpos, np.asarray(sys.init_q), rtol=1e-6)
+
+
+def _mujoco_fields(task, datas) -> dict:
+    """The task's fields of ``B`` ``mujoco.MjData``, stacked ``[B, ...]`` (MjData's own layouts: ``ximat [nbody, 9]``)."""
+    return {k: np.stack([np.asarray(getattr(d, k)) for d in datas]) for k in task.fields}
+
+
+def test_tasks_on_mujoco_c_data(brax_run):
+    """The numpy functions on batched ``mujoco.MjData`` fields: brax's reset state put through ``mj_forward``
+    gives brax's reset observation; one env step by MuJoCo's C library (float64) from it, with brax's action,
+    gives brax's (MJX, float32) observation and reward closely, from the data as ``mj_step`` leaves it; an
+    ``mj_forward`` after the step (kinematics and ``cvel`` of the new ``qpos``/``qvel``) would not."""
+    import mujoco
+
+    run, (model, task) = brax_run, tasks.load_model(brax_run["name"])
+    states, pipeline = brax_run["states"], brax_run["states"].pipeline_state
+    datas = [mujoco.MjData(model) for _ in range(N_ENVS)]
+    for b, d in enumerate(datas):
+        d.qpos[:], d.qvel[:] = np.asarray(pipeline.qpos[b, 0]), np.asarray(pipeline.qvel[b, 0])
+        mujoco.mj_forward(model, d)
+    before = _mujoco_fields(task, datas)
+    np.testing.assert_allclose(task.observation(np, before), states.obs[:, 0], rtol=RTOL, atol=ATOL)
+    action = np.asarray(run["actions"][:, 0])
+    for b, d in enumerate(datas):
+        d.ctrl[:] = task.ctrl(np, action[b])
+        for _ in range(task.n_frames):
+            mujoco.mj_step(model, d)
+    after = _mujoco_fields(task, datas)
+    np.testing.assert_allclose(task.observation(np, after), states.obs[:, 1], rtol=1e-4, atol=1e-4)
+    reward, _ = task.reward(np, before, after, action)
+    np.testing.assert_allclose(reward, states.reward[:, 1], rtol=1e-4, atol=1e-4)
+    for d in datas:
+        mujoco.mj_forward(model, d)
+    assert np.abs(task.observation(np, _mujoco_fields(task, datas)) - states.obs[:, 1]).max() > 0.1
