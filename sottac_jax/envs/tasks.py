@@ -15,13 +15,15 @@ They reproduce brax 0.14's ``envs/reacher.py`` and ``envs/humanoid.py`` on the
 included; ``tests/test_tasks.py`` checks them against brax's own ``step`` and
 ``reset``. What a physics backend must give them, as brax does:
 
+- brax's model (``load_model``): the MJCF with every joint-less body fused
+  into its parent, and the humanoid's solver options;
 - the data as ``mj_step`` (``mjx.step``) leaves it after the last of the
   ``n_frames`` substeps, with ``ctrl = task.ctrl(action)`` held through them:
   ``qpos``/``qvel`` integrated, but ``xpos``, ``xquat``, ``xipos``,
   ``ximat``, ``subtree_com``, ``cvel`` and ``qfrc_actuator`` from the forward
-  pass at the start of that substep (no ``mj_forward`` after the step); at a
-  reset, ``mj_forward`` of ``reset_noise``'s ``qpos, qvel`` with
-  ``ctrl = 0``;
+  pass at the start of that substep (no ``mj_forward`` after the step: it
+  moves reacher's observation by ~0.4 and humanoid's by ~1); at a reset,
+  ``mj_forward`` of ``reset_noise``'s ``qpos, qvel`` with ``ctrl = 0``;
 - no contact forces: neither task reads ``cfrc_ext`` (brax's humanoid leaves
   the external contact forces out of its observation), so
   ``mj_rnePostConstraint`` is not needed; its "com inertia" and "com
@@ -118,7 +120,8 @@ def _body(model, name: str) -> int:
 
     i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
     if i < 0:
-        raise ValueError(f"model {model.names[:20]!r}... has no body {name!r}")
+        bodies = [model.body(b).name for b in range(model.nbody)]
+        raise ValueError(f"the model has no body {name!r}; its bodies: {', '.join(bodies)}")
     return int(i)
 
 
