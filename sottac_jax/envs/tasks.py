@@ -207,20 +207,23 @@ class Reacher:
     def observation(self, xp, d: Mapping[str, Any]):
         """``[..., 11]`` from ``qpos``, ``qvel``... (``task.fields``) after a step or a reset."""
         qpos = d["qpos"]
-        arm_pos, arm_quat = d["xpos"][..., self.arm_body, :], d["xquat"][..., self.arm_body, :]
-        offset = xp.asarray(self.tip_offset, dtype=arm_pos.dtype)
-        tip_pos = arm_pos + _rotate(xp, xp.broadcast_to(offset, arm_pos.shape), arm_quat)
+        arm_pos = d["xpos"][..., self.arm_body, :]
+        offset = xp.broadcast_to(xp.asarray(self.tip_offset, dtype=arm_pos.dtype), arm_pos.shape)
         arm_vel, arm_ang = _point_velocity(xp, d["cvel"][..., self.arm_body, :], d["subtree_com"],
                                            self.tip_velocity_root, arm_pos)
-        tip_vel = arm_vel + xp.cross(arm_ang, xp.broadcast_to(offset, arm_pos.shape))
-        tip_to_target = tip_pos - d["xpos"][..., self.target_body, :]
+        tip_vel = arm_vel + xp.cross(arm_ang, offset)
         return xp.concatenate([xp.cos(qpos[..., :2]), xp.sin(qpos[..., :2]), qpos[..., 2:], tip_vel[..., :2],
-                               tip_to_target], axis=-1)
+                               self._tip_to_target(xp, d)], axis=-1)
+
+    def _tip_to_target(self, xp, d):
+        arm_pos, arm_quat = d["xpos"][..., self.arm_body, :], d["xquat"][..., self.arm_body, :]
+        offset = xp.broadcast_to(xp.asarray(self.tip_offset, dtype=arm_pos.dtype), arm_pos.shape)
+        return arm_pos + _rotate(xp, offset, arm_quat) - d["xpos"][..., self.target_body, :]
 
     def reward(self, xp, before: Mapping[str, Any], after: Mapping[str, Any], action):
         """``(reward [...], {reward_dist, reward_ctrl})``: ``-|tip - target| - |action|²``."""
         del before
-        reward_dist = -_safe_norm(xp, self.observation(xp, after)[..., -3:])
+        reward_dist = -_safe_norm(xp, self._tip_to_target(xp, after))
         reward_ctrl = -self.ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
         return reward_dist + reward_ctrl, {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl}
 
@@ -331,7 +334,7 @@ class Humanoid:
         p = xipos - com[..., None, :]
         eye = xp.eye(3, dtype=xipos.dtype)
         parallel = xp.sum(p * p, axis=-1)[..., None, None] * eye - p[..., :, None] * p[..., None, :]
-        i = xp.einsum("...ij,...j,...kj->...ik", rot, inertia, rot) + mass[:, None, None] * parallel
+        i = xp.matmul(rot * inertia[:, None, :], xp.swapaxes(rot, -1, -2)) + mass[:, None, None] * parallel
         n = mass.shape[0]
         com_inertia = xp.concatenate([xp.reshape(i, i.shape[:-2] + (9,)),
                                       xp.broadcast_to(mass[:, None], i.shape[:-3] + (n, 1))], axis=-1)
