@@ -132,6 +132,8 @@ def test_tasks_reproduce_brax(brax_run):
     assert task.fields and set(task.metric_names) == set(run["states"].metrics)
     assert run["states"].obs.shape[-1] == run["adapter"].obs_dim
     assert _mismatches(task, run) == []
+    drawn = jax.vmap(task.jax_reset_uniforms)(run["keys"])
+    assert {k: v.shape[1:] for k, v in drawn.items()} == task.reset_uniform_shapes()
     within = run["steps"] <= run["episode_length"]
     truncated = (np.asarray(run["states"].info["truncation"][:, 1:]) > 0) & within
     done = (np.asarray(run["states"].done[:, 1:]) > 0) & within
@@ -167,6 +169,8 @@ def test_model_has_brax_options(brax_run):
             np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=option.name)
             compared.append(option.name)
     assert {"timestep", "solver", "iterations", "ls_iterations", "disableflags"} <= set(compared), compared
+    assert model.nbody == sys.nbody and model.nq == sys.nq  # brax's fused bodies
+    np.testing.assert_allclose(model.body_mass, sys.body_mass, rtol=1e-6)
     assert task.dt == pytest.approx(float(brax_run["adapter"].env.unwrapped.dt))
     assert task.n_frames == brax_run["adapter"].env.unwrapped._n_frames
     np.testing.assert_allclose(task.init_qpos, np.asarray(sys.init_q), rtol=1e-6)
