@@ -60,6 +60,10 @@ class TrainConfig:
     """A training run: environment, method, and every hyperparameter."""
 
     env: str = _field("cartpole", "environment name (see sottac_jax.envs)", group="run")
+    physics: str = _field(
+        "auto", f"physics of a MuJoCo env: {', '.join(envs.PHYSICS)} (native on a CPU-only machine, mjx "
+        f"with an accelerator); native ports: {', '.join(envs.NATIVE_ENVS)}", group="run",
+    )
     method: str = _field("acgn2", f"actor-step rule: {', '.join(METHODS)}", group="static")
     seeds: tuple[int, ...] = _field(PAPER_SEEDS, "run seeds, vmapped together", group="run")
     total_steps: int = _field(300_000, "environment steps per seed", group="run")
@@ -238,6 +242,7 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
         spec = envs.get_spec(self.env)
+        envs.check_physics(self.env, self.physics)
         self.actor.validate()
         # Where the registry knows the actions are continuous; other envs are checked with their
         # action space when the learner is built (LearnerSpec.from_config).

@@ -4,11 +4,11 @@ From the same state and controls, the native (C, float64) and MJX (XLA,
 float32) trajectories of brax's ``reacher`` and ``humanoid`` agree for the
 first 10 env steps; they part later (float32 against float64, then chaos once
 the humanoid falls). Measured here over 10 env steps, 3 envs, random controls
-(max |native − MJX| over the steps; humanoid, then reacher): qpos 2.2e-6
-(1.2e-6 at step 9), 1.8e-7; qvel 3e-4, 1.1e-6; xpos 4.1e-7, 1.2e-8; xquat
-5.7e-7, 7.9e-8; xvel 2.2e-5, 6e-8; xang 1.4e-4, 7.2e-7; subtree_com 5.4e-7,
-2.3e-8; actuator_force 7.4e-9, 2.9e-8. The
-tolerances are those with a margin of about 10× (``_TOL``).
+(max |native − MJX| over the steps; humanoid, then reacher): qpos 4.6e-6,
+1.8e-7; qvel 6.6e-4, 1.1e-6; xpos 5.3e-7, 1.2e-8; xquat 1.2e-6, 7.9e-8; xipos
+6.4e-7, 2.3e-8; ximat 2.5e-6, 2.3e-7; subtree_com 6.4e-7, 2.3e-8; cvel 5.5e-4,
+7.2e-7; qfrc_actuator 3.8e-6, 1.3e-5. The tolerances are those with a margin
+of about 10× (``_TOL``).
 
 The native trajectory is also ``mj_step``'s, env by env, to 1e-10 (not bit
 for bit: ``rollout`` does not return the solver's warmstart, which native
@@ -30,10 +30,10 @@ from sottac_jax.envs import native_physics
 N_ENVS, N_STEPS = 3, 10
 # Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
 _TOL = {
-    "humanoid": {"qpos": 2e-5, "qvel": 3e-3, "xpos": 4e-6, "xquat": 6e-6, "xvel": 2e-4, "xang": 1.5e-3,
-                 "subtree_com": 5e-6, "actuator_force": 1e-7},
-    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "xquat": 8e-7, "xvel": 6e-7, "xang": 7e-6,
-                "subtree_com": 2e-7, "actuator_force": 3e-7},
+    "humanoid": {"qpos": 5e-5, "qvel": 7e-3, "xpos": 5e-6, "xquat": 1.2e-5, "xipos": 6e-6, "ximat": 2.5e-5,
+                 "subtree_com": 6e-6, "cvel": 6e-3, "qfrc_actuator": 4e-5},
+    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "xquat": 8e-7, "xipos": 2.5e-7, "ximat": 2.5e-6,
+                "subtree_com": 2.5e-7, "cvel": 7e-6, "qfrc_actuator": 1.3e-4},
 }
 
 
@@ -46,17 +46,19 @@ def _start(env_id, model, rng):
     return qpos, qvel, ctrl
 
 
+NAMES = ("qpos", "qvel") + native_physics.FIELDS
+
+
 def _brax_fields(ps):
-    """brax's MJX pipeline state [B, ...] under native physics' field names, float64."""
-    fields = dict(qpos=ps.q, qvel=ps.qd, xpos=ps.x.pos, xquat=ps.x.rot, xvel=ps.xd.vel, xang=ps.xd.ang,
-                  subtree_com=ps.subtree_com[:, 1:], actuator_force=ps.actuator_force)
-    return {k: np.asarray(v, np.float64) for k, v in fields.items()}
+    """brax's MJX pipeline state [B, ...] (an ``mjx.Data``: the same names), float64, ``ximat`` flat as MjData's."""
+    out = {k: np.asarray(getattr(ps, k), np.float64) for k in NAMES}
+    out["ximat"] = out["ximat"].reshape(out["ximat"].shape[:-2] + (9,))
+    return out
 
 
 def _mujoco_fields(d):
-    """An ``MjData``'s fields under native physics' names (bodies but the world)."""
-    return dict(qpos=d.qpos, qvel=d.qvel, xpos=d.xpos[1:], xquat=d.xquat[1:], subtree_com=d.subtree_com[1:],
-                actuator_force=d.actuator_force)
+    """An ``MjData``'s fields."""
+    return {k: getattr(d, k) for k in NAMES}
 
 
 def _trajectories(env_id):

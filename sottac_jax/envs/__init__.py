@@ -12,9 +12,12 @@ environment of those libraries through the same adapters.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 
-from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
+import jax
+
+from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
 from sottac_jax.envs.gymnax_env import GymnaxEnv
 
 # Optional dependency of each adapter module: (module, pip package).
@@ -22,7 +25,11 @@ _ADAPTERS = {
     "gymnax": ("sottac_jax.envs.gymnax_env", "GymnaxEnv", "gymnax"),
     "brax": ("sottac_jax.envs.brax_env", "BraxEnv", "brax mujoco-mjx"),
     "gymnasium": ("sottac_jax.envs.gymnasium_env", "GymnasiumEnv", "gymnasium[box2d]"),
+    "native": ("sottac_jax.envs.native_env", "NativeEnv", "brax mujoco-mjx"),
 }
+# Which physics steps a MuJoCo env: auto (native on a CPU-only machine, mjx where JAX has an accelerator),
+# native (MuJoCo's C engine on the host, where the task is ported: NATIVE_ENVS) or mjx (brax's MJX in the scan).
+PHYSICS = ("auto", "native", "mjx")
 
 
 def _adapter(prefix: str):
@@ -55,6 +62,8 @@ ENVS: dict[str, EnvSpec] = {
     "reacher": EnvSpec(
         name="reacher",
         make=lambda: _adapter("brax").make("reacher", name="reacher", episode_length=50),
+        native=lambda: _adapter("native").make("reacher", name="reacher", episode_length=50),
+        physics="mjx",
         policy="gaussian_mlp",
         return_threshold=None,
         side_by_side=False,
@@ -65,6 +74,8 @@ ENVS: dict[str, EnvSpec] = {
     "humanoid": EnvSpec(
         name="humanoid",
         make=lambda: _adapter("brax").make("humanoid", name="humanoid", episode_length=1000),
+        native=lambda: _adapter("native").make("humanoid", name="humanoid", episode_length=1000),
+        physics="mjx",
         policy="gaussian_mlp",
         return_threshold=None,
         side_by_side=False,
@@ -88,22 +99,67 @@ def valid_names() -> str:
     return f"{named}; or {prefixed}"
 
 
-def get_spec(name: str) -> EnvSpec:
-    """The spec of a named or prefixed environment; ``ValueError`` otherwise."""
+def _base_spec(name: str) -> EnvSpec:
     if name in ENVS:
         return ENVS[name]
     prefix, sep, env_id = name.partition(":")
     if sep and env_id and prefix in PREFIXES:
+        brax = prefix == "brax"
         return EnvSpec(
             name=name,
             make=lambda: _adapter(prefix).make(env_id),
-            policy="gaussian_mlp" if prefix == "brax" else "auto",
+            policy="gaussian_mlp" if brax else "auto",
             return_threshold=None,
             host=prefix == "gymnasium",
-            side_by_side=prefix != "brax",
+            side_by_side=not brax,
             description=f"{prefix} {env_id}",
+            native=(lambda: _adapter("native").make(env_id)) if brax and env_id in NATIVE_ENVS else None,
+            physics="mjx" if brax else None,
         )
     raise ValueError(f"unknown environment {name!r}; valid: {valid_names()}")
+
+
+def native_names() -> list[str]:
+    """The environment names native physics can step."""
+    return [n for n in ENVS if ENVS[n].native is not None] + [f"brax:{e}" for e in NATIVE_ENVS]
+
+
+def check_physics(name: str, physics: str) -> None:
+    """``ValueError`` unless env ``name`` can run on ``physics`` (one of ``PHYSICS``), saying what can;
+    starts nothing (``resolve_physics`` asks JAX which devices it has)."""
+    if physics not in PHYSICS:
+        raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
+    spec = _base_spec(name)
+    if spec.physics is None and physics != "auto":
+        raise ValueError(f"physics {physics} applies to the MuJoCo environments (reacher, humanoid, brax:<name>); "
+                         f"{name} has its own simulator: leave physics at auto")
+    if physics == "native" and spec.native is None:
+        raise ValueError(f"native physics has no port of {name}; ported: {', '.join(native_names())} "
+                         "(physics mjx steps any brax env)")
+
+
+def resolve_physics(name: str, physics: str = "auto") -> str | None:
+    """The physics ``physics`` means for env ``name``: ``"native"`` or ``"mjx"`` for a MuJoCo env
+    (``"auto"``: native on a CPU-only machine where the task is ported, else mjx), ``None`` for the
+    others. Initialises JAX's backends (to see whether there is an accelerator)."""
+    check_physics(name, physics)
+    spec = _base_spec(name)
+    if spec.physics is None:
+        return None
+    if physics == "auto":
+        return "native" if spec.native is not None and jax.default_backend() == "cpu" else "mjx"
+    return physics
+
+
+def get_spec(name: str, physics: str | None = None) -> EnvSpec:
+    """The spec of a named or prefixed environment; ``ValueError`` otherwise. With ``physics``
+    (``resolve_physics``) a MuJoCo env's spec is that physics' (native steps on the host); without,
+    the registered one (MJX), which is what validation and the env's shapes need."""
+    spec = _base_spec(name)
+    if physics is not None and resolve_physics(name, physics) == "native":
+        return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native",
+                                   description=spec.description.replace("brax/MJX", "native MuJoCo"))
+    return spec
 
 
 def _registered(prefix: str) -> list[str]:
@@ -133,10 +189,10 @@ def check_env(name: str) -> EnvSpec:
     return spec
 
 
-def make_env(name: str):
-    """Build the environment ``name`` (see ``get_spec``)."""
-    return get_spec(name).make()
+def make_env(name: str, physics: str | None = None):
+    """Build the environment ``name`` (on ``physics``: see ``get_spec``)."""
+    return get_spec(name, physics).make()
 
 
-__all__ = ["ENVS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "get_spec", "make_env",
-           "valid_names"]
+__all__ = ["ENVS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env",
+           "check_physics", "get_spec", "make_env", "native_names", "resolve_physics", "valid_names"]

@@ -95,6 +95,9 @@ class EnvSpec:
     whose batched Cholesky calls on two devices at once deadlock XLA:CPU's
     shared thread pool (measured: a Humanoid sweep on two CPU devices hung at
     its first chunk), so a run of it takes one CPU device (``LaneMesh.for_lanes``).
+    ``native`` builds the same task on native MuJoCo physics, stepped on the
+    host (``sottac_jax.envs.native_env``), where it is ported; ``physics`` is
+    which physics ``make`` builds (``None``: the env has no choice of physics).
     """
 
     name: str
@@ -106,7 +109,12 @@ class EnvSpec:
     description: str = ""
     q_baseline: str = "batch_min"
     q_baseline_reason: str = "rewards of unknown sign: Q̂ shifted so the batch minimum is 0"
+    native: Callable[[], Any] | None = None
+    physics: str | None = None
 
+
+# brax envs whose task sottac_jax.envs.tasks ports and native MuJoCo physics steps (sottac_jax.envs.native_env).
+NATIVE_ENVS = ("reacher", "humanoid")
 
 LISTED = 30  # a registry of at most this many ids is listed whole when nothing is close
 

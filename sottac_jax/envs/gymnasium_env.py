@@ -156,3 +156,13 @@ class GymnasiumEnv:
     def to_env_actions(self, actions: np.ndarray) -> np.ndarray:
         """Policy actions ``[n, ...]`` as the env takes them (offset or clipped)."""
         return self.recipe().to_env_actions(actions)
+
+    # A Box2D world cannot be saved: a resumed run starts its training envs afresh.
+    saves_state = False
+
+    def vector_env(self, num_envs: int, num_workers: int | None = None):
+        """``num_envs`` copies in a ``HostVectorEnv`` over ``num_workers`` processes (``None``: by the cores)."""
+        from sottac_jax.envs.host_vector import HostVectorEnv, default_num_workers
+
+        workers = default_num_workers(num_envs) if num_workers is None else num_workers
+        return HostVectorEnv(self, num_envs, workers)

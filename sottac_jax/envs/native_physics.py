@@ -20,26 +20,29 @@ hand it back, so it is recovered from the last substep as
 the trajectory is ``mj_step``'s to ~1e-12 over 10 env steps, not bit for bit
 (tested to 1e-10). ``get_state``/``set_state`` save and restore it exactly.
 
-The fields ``step`` returns follow brax's MJX pipeline state: ``qpos``,
-``qvel`` after the env step, and the kinematic fields of the state before its
-last substep (``mjx.step`` is forward-then-integrate, and brax reads
-``data.xpos`` after it): per body but the world, as brax's ``x`` and ``xd``,
-``xpos``, ``xquat``, ``xvel`` and ``xang`` (the body origin's linear and the
-body's angular velocity, world frame: brax's ``xd.vel``, ``xd.ang``) and
-``subtree_com``; and ``actuator_force`` [B, nu]. They come out of the same C
-call as MuJoCo sensors (``framepos``, ``framequat``, ``framelinvel``,
-``frameangvel``, ``subtreecom``, ``actuatorfrc``) added to the model, which
-MuJoCo evaluates in each substep's forward pass before integrating: the
-sensors of the last substep are those fields, for about a tenth of the step's
-time (``experiments.bench_physics``'s ``no sensors`` rows). Sensors change
-nothing in the dynamics (tested bit for bit against the model without them).
-``reset`` gives the fields of the reset state itself, after ``mj_forward``, as
-brax's ``pipeline_init`` does.
+The fields ``step`` returns follow brax's MJX pipeline state, under the
+names ``mujoco.MjData`` and ``mjx.Data`` both give them (what
+``sottac_jax.envs.tasks`` reads): ``qpos``, ``qvel`` after the env step, and
+the fields of the forward pass at the start of its last substep (``mjx.step``
+is forward-then-integrate, and brax reads ``data.xpos`` after it): per body,
+the world included, ``xpos``, ``xquat``, ``xipos``, ``ximat [.., 9]``,
+``subtree_com``, ``cvel`` (``[angular, linear]`` at the subtree com of the
+body's root) and ``qfrc_actuator [B, nv]``. They come out of the same C call
+as MuJoCo sensors added to the model (``framepos``, ``framequat``, the frame
+axes, ``framelinvel``, ``frameangvel``, ``subtreecom``, ``jointactuatorfrc``),
+which MuJoCo evaluates in each substep's forward pass before integrating:
+the sensors of the last substep are those fields (``cvel`` is recomposed from
+the body's linear and angular velocity, equal to MuJoCo's up to rounding),
+for about a tenth of the step's time (``experiments.bench_physics``'s ``no
+sensors`` rows). Sensors change nothing in the dynamics (tested bit for bit
+against the model without them). ``reset`` gives the fields of the reset
+state itself, after ``mj_forward``, as brax's ``pipeline_init`` does.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 from xml.etree import ElementTree
 
 import mujoco
@@ -47,23 +50,25 @@ import mujoco.rollout
 import numpy as np
 from etils import epath
 
+from sottac_jax.envs.base import NATIVE_ENVS
 from sottac_jax.envs.brax_env import import_brax
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CTRL = mujoco.mjtState.mjSTATE_CTRL.value
 _S = mujoco.mjtSensor
-# The fields a task reads besides qpos and qvel, each [B, nbody - 1, width] (world excluded), and the
-# sensor that gives each (see the module docstring); then actuator_force [B, nu].
-BODY_FIELDS = {
-    "xpos": (_S.mjSENS_FRAMEPOS, 3),
-    "xquat": (_S.mjSENS_FRAMEQUAT, 4),
-    "xvel": (_S.mjSENS_FRAMELINVEL, 3),
-    "xang": (_S.mjSENS_FRAMEANGVEL, 3),
-    "subtree_com": (_S.mjSENS_SUBTREECOM, 3),
+# The sensors that give each per-body field [B, nbody, width] (see the module docstring): (sensor, frame of
+# the body it reads: its origin's xbody or its inertial body), their widths concatenated.
+_BODY_SENSORS = {
+    "xpos": ((_S.mjSENS_FRAMEPOS, "xbody"),),
+    "xquat": ((_S.mjSENS_FRAMEQUAT, "xbody"),),
+    "xipos": ((_S.mjSENS_FRAMEPOS, "body"),),
+    "ximat": ((_S.mjSENS_FRAMEXAXIS, "body"), (_S.mjSENS_FRAMEYAXIS, "body"), (_S.mjSENS_FRAMEZAXIS, "body")),
+    "subtree_com": ((_S.mjSENS_SUBTREECOM, "body"),),
+    "body_velocity": ((_S.mjSENS_FRAMEANGVEL, "xbody"), (_S.mjSENS_FRAMELINVEL, "xbody")),
 }
-FIELDS = (*BODY_FIELDS, "actuator_force")
-# brax envs ported to native physics: the MJX model's options are copied exactly.
-NATIVE_ENVS = ("reacher", "humanoid")
+_WIDTH = {_S.mjSENS_FRAMEQUAT: 4}
+# What ``step`` gives besides qpos and qvel, under MjData's names: every field a task may read.
+FIELDS = ("xpos", "xquat", "xipos", "ximat", "subtree_com", "cvel", "qfrc_actuator")
 
 
 def _options(brax_sys) -> dict:
@@ -91,22 +96,24 @@ def model_from_brax(brax_sys) -> mujoco.MjModel:
 
 
 def model_with_sensors(env_id: str, brax_sys) -> mujoco.MjModel:
-    """``model_from_brax`` with the sensors of ``FIELDS`` appended: the MJCF of brax's env, its bodies
-    fused as ``brax.io.mjcf.load_mjmodel`` fuses them, through ``MjSpec``."""
+    """``model_from_brax`` with the sensors that give ``FIELDS`` appended: the MJCF of brax's env, its
+    bodies fused as ``brax.io.mjcf.load_mjmodel`` fuses them, through ``MjSpec``."""
     from brax.io import mjcf
 
     elem = ElementTree.fromstring((epath.resource_path("brax") / f"envs/assets/{env_id}.xml").read_text())
     mjcf._fuse_bodies(elem)
     spec = mujoco.MjSpec.from_string(ElementTree.tostring(elem, encoding="unicode"))
-    bodies = [b.name for b in spec.bodies][1:]
-    for name, (kind, _) in BODY_FIELDS.items():
+    bodies = [b.name for b in spec.bodies]
+    for field, sensors in _BODY_SENSORS.items():
         for body in bodies:
-            obj = mujoco.mjtObj.mjOBJ_BODY if kind == _S.mjSENS_SUBTREECOM else mujoco.mjtObj.mjOBJ_XBODY
-            spec.add_sensor(name=f"native_{name}_{body}", type=kind, objtype=obj, objname=body)
-    for k, act in enumerate(spec.actuators):
-        act.name = act.name or f"native_actuator_{k}"  # a sensor names its actuator; reacher's have no names
-        spec.add_sensor(name=f"native_actuator_force_{act.name}", type=_S.mjSENS_ACTUATORFRC,
-                        objtype=mujoco.mjtObj.mjOBJ_ACTUATOR, objname=act.name)
+            for k, (kind, frame) in enumerate(sensors):
+                obj = mujoco.mjtObj.mjOBJ_XBODY if frame == "xbody" else mujoco.mjtObj.mjOBJ_BODY
+                spec.add_sensor(name=f"native_{field}_{k}_{body}", type=kind, objtype=obj, objname=body)
+    for k, joint in enumerate(spec.joints):
+        if joint.type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            joint.name = joint.name or f"native_joint_{k}"  # a sensor names its joint
+            spec.add_sensor(name=f"native_qfrc_actuator_{joint.name}", type=_S.mjSENS_JOINTACTFRC,
+                            objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=joint.name)
     mj = spec.compile()
     base = brax_sys.mj_model
     if (mj.nbody, mj.nq, mj.nv, mj.nu, mj.ngeom) != (base.nbody, base.nq, base.nv, base.nu, base.ngeom):
@@ -171,19 +178,22 @@ class NativePhysics:
         self._reset_done = False
 
     @staticmethod
-    def _sensor_layout(model) -> dict[str, tuple[slice, tuple[int, ...]]]:
-        """Where each field lies in ``sensordata`` (empty when the model lacks the native sensors)."""
+    def _sensor_layout(model) -> dict[str, Any]:
+        """Where each field's sensors lie in ``sensordata``: per body field a slice of ``[nbody, width]``
+        values, and for ``qfrc_actuator`` the sensors' addresses and their joints' dofs (empty when the
+        model lacks the native sensors)."""
         names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SENSOR, i) or "" for i in range(model.nsensor)]
-        nb = model.nbody - 1
-        layout, widths = {}, {name: width for name, (_, width) in BODY_FIELDS.items()}
-        widths["actuator_force"] = 1
-        for name, width in widths.items():
-            ids = [i for i, n in enumerate(names) if n.startswith(f"native_{name}_")]
+        layout: dict[str, Any] = {}
+        for field, sensors in _BODY_SENSORS.items():
+            ids = [i for i, n in enumerate(names) if n.startswith(f"native_{field}_")]
             if not ids:
                 return {}
+            width = sum(_WIDTH.get(kind, 3) for kind, _ in sensors)
             start = int(model.sensor_adr[ids[0]])
-            count = nb if name in BODY_FIELDS else model.nu
-            layout[name] = (slice(start, start + count * width), (count, width) if name in BODY_FIELDS else (count,))
+            layout[field] = (slice(start, start + model.nbody * width), (model.nbody, width))
+        ids = [i for i, n in enumerate(names) if n.startswith("native_qfrc_actuator_")]
+        layout["qfrc_actuator"] = (model.sensor_adr[ids].astype(int),
+                                   model.jnt_dofadr[model.sensor_objid[ids]].astype(int))
         return layout
 
     @classmethod
@@ -203,9 +213,31 @@ class NativePhysics:
 
     def _fields(self) -> dict[str, np.ndarray]:
         out = {"qpos": self._state[:, 1:1 + self.model.nq].copy(), "qvel": self._state[:, self._qvel].copy()}
-        for name, (where, shape) in self._layout.items():
-            out[name] = self._last_sensors[:, where].reshape(self.num_envs, *shape).copy()
+        if not self._layout:
+            return out
+        sensors, b = self._last_sensors, self.num_envs
+        body = {field: sensors[:, where].reshape(b, *shape).copy() for field, (where, shape) in
+                ((f, self._layout[f]) for f in _BODY_SENSORS)}
+        out.update(xpos=body["xpos"], xquat=body["xquat"], xipos=body["xipos"], subtree_com=body["subtree_com"])
+        # the frame axes are ximat's columns
+        out["ximat"] = np.swapaxes(body["ximat"].reshape(b, -1, 3, 3), -1, -2).reshape(b, -1, 9)
+        # MuJoCo's cvel: [angular, linear], the linear velocity at the subtree com of the body's root
+        ang, lin = body["body_velocity"][..., :3], body["body_velocity"][..., 3:]
+        lever = body["subtree_com"][:, self.model.body_rootid] - body["xpos"]
+        out["cvel"] = np.concatenate([ang, lin + np.cross(ang, lever)], axis=-1)
+        adr, dof = self._layout["qfrc_actuator"]
+        out["qfrc_actuator"] = np.zeros((b, self.model.nv))
+        out["qfrc_actuator"][:, dof] = sensors[:, adr]
         return out
+
+    def field_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Each field's shape per env, as ``step`` and ``reset`` give it."""
+        m = self.model
+        shapes = {"qpos": (m.nq,), "qvel": (m.nv,)}
+        if self._layout:
+            shapes.update(xpos=(m.nbody, 3), xquat=(m.nbody, 4), xipos=(m.nbody, 3), ximat=(m.nbody, 9),
+                          subtree_com=(m.nbody, 3), cvel=(m.nbody, 6), qfrc_actuator=(m.nv,))
+        return shapes
 
     def _check(self, name: str, x, width: int) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -273,5 +305,5 @@ class NativePhysics:
         self._reset_done = True
 
 
-__all__ = ["BODY_FIELDS", "FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "model_from_brax",
+__all__ = ["FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "model_from_brax",
            "model_with_sensors", "option_mismatches"]

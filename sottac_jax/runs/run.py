@@ -172,6 +172,8 @@ def prepare(
     if not grid:  # a sweep's base is validated with each point applied (grid_points)
         config.validate()
     options.validate()
+    # "auto" physics is decided here, once, and written into the run's config: a resumed run keeps it.
+    config = config.replace(physics=envs.resolve_physics(config.env, config.physics) or config.physics)
     out_dir = Path(out_dir)
     grid = sweep.validate_grid(config, grid)
     if not resume:
@@ -391,7 +393,8 @@ class _Loop:
         """``driver.compile(lanes)``, in a thread of its own so that a signal is answered at once
         (Python runs its handlers in the main thread, between bytecodes, never inside XLA's compile)."""
         config = self.plan.groups[g].config
-        self.say(f"compiling {config.env} / {config.method}: {lanes_said(len(self.plan.lane_ids(g)))} "
+        on = f" on {config.physics} physics" if config.physics != "auto" else ""
+        self.say(f"compiling {config.env}{on} / {config.method}: {lanes_said(len(self.plan.lane_ids(g)))} "
                  f"(program {g + 1} of {len(self.plan.groups)})")
         out: dict[str, Any] = {}
 
@@ -473,6 +476,7 @@ class _Loop:
             "processes": processes.count(),
             "jax_version": jax.__version__,
             "device": str(plan.mesh.devices[0]),
+            "physics": envs.resolve_physics(config.env, config.physics),
             "started": self.origin.started,
             "resumes": log.resumes,
             "last_checkpoint": self.checkpoints.last_step,

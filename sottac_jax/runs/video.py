@@ -33,6 +33,7 @@ from sottac_jax import envs
 from sottac_jax.envs.brax_env import BraxEnv
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
 from sottac_jax.envs.gymnax_env import GymnaxEnv
+from sottac_jax.envs.native_env import NativeEnv
 from sottac_jax.training import learner
 from sottac_jax.training.learner import LearnerSpec, PolicyView
 
@@ -127,13 +128,32 @@ def _cartpole_frames(states) -> list[np.ndarray]:
     return frames
 
 
-def _brax_frames(env, states) -> list[np.ndarray]:
+def _native_states(env: NativeEnv, act, seed: int, max_steps: int) -> list:
+    """One episode of native physics (an evaluation env seeded with ``seed``), its ``(q, qd)`` per step."""
+    from types import SimpleNamespace
+
+    vec = env.vector_env(1, 1)
+    try:
+        obs = vec.eval_reset([seed])
+        states = [SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0])]
+        for _ in range(max_steps):
+            obs, _, done = vec.eval_step(np.asarray(act(jnp.asarray(obs[0], jnp.float32)))[None])
+            states.append(SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0]))
+            if done[0]:
+                break
+    finally:
+        vec.close()
+    return states
+
+
+def _brax_frames(brax_sys, states, name: str) -> list[np.ndarray]:
+    """Frames of ``states`` (brax pipeline states, or anything with their ``q`` and ``qd``) by MuJoCo's renderer."""
     from brax.io import image
 
     try:
-        return list(image.render_array(env.env.sys, [s.pipeline_state for s in states], height=240, width=320))
+        return list(image.render_array(brax_sys, states, height=240, width=320))
     except Exception as err:  # noqa: BLE001 - whatever the GL layer raised, said plainly
-        raise VideoError(f"{env.name} cannot be rendered here: MuJoCo's renderer found no OpenGL context "
+        raise VideoError(f"{name} cannot be rendered here: MuJoCo's renderer found no OpenGL context "
                          f"({type(err).__name__}: {str(err).splitlines()[0][:160]}); headless machines need "
                          f"MUJOCO_GL=egl (MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset')})") from None
 
@@ -141,7 +161,7 @@ def _brax_frames(env, states) -> list[np.ndarray]:
 def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.ndarray]:
     """The frames of one greedy episode of lane ``lane`` of a loaded checkpoint."""
     config = saved.config
-    env = envs.get_spec(config.env).make()
+    env = envs.get_spec(config.env, config.physics).make()
     spec = LearnerSpec.from_config(config, env)
     act = _greedy(spec, saved, lane)
     steps = max_steps or env.max_episode_steps
@@ -154,7 +174,11 @@ def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.nd
         with _quiet_sdl():
             return _cartpole_frames(states)
     if isinstance(env, BraxEnv):
-        return _brax_frames(env, _jax_states(env, act, seed, steps))
+        return _brax_frames(env.env.sys, [s.pipeline_state for s in _jax_states(env, act, seed, steps)], env.name)
+    if isinstance(env, NativeEnv):
+        from sottac_jax.envs.native_physics import brax_env
+
+        return _brax_frames(brax_env(env.env_id).sys, _native_states(env, act, seed, steps), env.name)
     raise VideoError(f"{config.env} cannot be rendered: only gymnasium envs, gymnax CartPole-v1 and brax envs "
                      "have a renderer here")
 

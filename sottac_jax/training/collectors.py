@@ -10,8 +10,9 @@ only steps environments.
 - The scan collector (``scan_reset``, ``scan_rollout``, ``scan_evaluate``):
   pure, unbatched (one lane) functions for a ``JaxEnv`` (gymnax, brax/MJX),
   stepped inside ``lax.scan``.
-- ``HostCollector``: gymnasium envs of every lane stepped on the host
-  (``sottac_jax.envs.host_vector``), one jitted, lane-vmapped ``act`` per step.
+- ``HostCollector``: the envs of every lane stepped on the host — gymnasium's
+  (``sottac_jax.envs.host_vector``) or MuJoCo's C engine
+  (``sottac_jax.envs.native_env``) — one jitted, lane-vmapped ``act`` per step.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sottac_jax.envs.base import auto_reset
-from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, HostVectorEnv, default_num_workers, env_seeds
+from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, env_seeds
 from sottac_jax.training import learner
 from sottac_jax.training.episodes import (
     EpisodeCarry,
@@ -180,7 +181,12 @@ class ActPrograms(NamedTuple):
 
 
 class HostCollector:
-    """Every lane's gymnasium envs (under several processes, this process's lanes'), stepped on the host.
+    """Every lane's host-stepped envs (under several processes, this process's lanes').
+
+    ``env`` is a ``GymnasiumEnv`` or a ``NativeEnv``: what it gives is its
+    ``vector_env(num_envs, num_workers)``; where it ``saves_state``,
+    ``env_state``/``set_env_state`` hold every lane's envs exactly, so that a
+    resumed run continues its episodes.
 
     Lanes that compute the same thing (the same key and hyperparameters:
     the copies that pad a lane axis) share their envs, which step once with
@@ -200,7 +206,7 @@ class HostCollector:
         self.env = env
         self.num_workers = num_workers
         self.timing = HostTiming()
-        self._vec: HostVectorEnv | None = None
+        self._vec = None  # env.vector_env(...)
         self._unique = self._position = None
         self._obs = None  # [U, N, obs_dim]
         self._episodes: EpisodeCarry | None = None  # [U, N]
@@ -374,8 +380,42 @@ class HostCollector:
         self.timing.eval_s += time.perf_counter() - t0
         return total[position]
 
+    # -- the envs' state (envs that save it: NativeEnv) ----------------------------------
+
     @property
-    def vector_env(self) -> HostVectorEnv | None:
+    def saves_state(self) -> bool:
+        """Whether the envs' state can be saved (``env_state``): a MuJoCo state can, a Box2D world cannot."""
+        return bool(getattr(self.env, "saves_state", False))
+
+    def _carry_width(self) -> int:
+        return self.env.obs_dim + 3  # obs (float32), episode return (float64), episode length (int32)
+
+    def env_state_shape(self, lanes: int) -> jax.ShapeDtypeStruct:
+        """``[lanes, N, W]`` uint32: what ``env_state`` returns."""
+        width = self.env.state_width() + self._carry_width()
+        return jax.ShapeDtypeStruct((lanes, self.spec.num_envs, width), np.uint32)
+
+    def env_state(self) -> np.ndarray:
+        """``[L, N, W]`` uint32: every lane's envs and this collector's episode carry, packed exactly."""
+        u, n = len(self._unique), self.spec.num_envs
+        envs = self._vec.get_state().reshape(u, n, -1)
+        carry = [np.ascontiguousarray(self._obs, np.float32).view(np.uint32),
+                 np.ascontiguousarray(self._episodes.episode_return, np.float64)[..., None].view(np.uint32),
+                 np.ascontiguousarray(self._episodes.episode_length, np.int32)[..., None].view(np.uint32)]
+        return np.concatenate([envs] + carry, axis=-1)[self._position]
+
+    def set_env_state(self, identity: np.ndarray, state) -> None:
+        """Continue from ``env_state``'s ``state [L, N, W]`` for the lanes of ``identity``."""
+        self.set_lanes(identity)
+        state = np.ascontiguousarray(np.asarray(state)[self._unique], np.uint32)
+        u, n, obs_dim = len(self._unique), self.spec.num_envs, self.env.obs_dim
+        envs, obs, ret, length = np.split(state, np.cumsum([state.shape[-1] - obs_dim - 3, obs_dim, 2]), axis=-1)
+        self._vec.set_state(envs.reshape(u * n, -1))
+        self._obs = obs.copy().view(np.float32)
+        self._episodes = EpisodeCarry(ret.copy().view(np.float64)[..., 0], length.copy().view(np.int32)[..., 0])
+
+    @property
+    def vector_env(self):
         """The training/evaluation envs (``None`` before ``reset``)."""
         return self._vec
 
@@ -390,5 +430,4 @@ class HostCollector:
         if self._vec is not None and self._vec.num_envs != total:
             self.close()
         if self._vec is None:
-            workers = default_num_workers(total) if self.num_workers is None else self.num_workers
-            self._vec = HostVectorEnv(self.env, total, workers)
+            self._vec = self.env.vector_env(total, self.num_workers)

@@ -7,8 +7,8 @@ evaluation), its lane axis sharded over a one-dimensional device mesh
 
 - ``JaxDriver``: the scan collector, so a chunk of ``iterations_per_chunk``
   iterations (rollout, critic, actor) is one ``lax.scan``;
-- ``HostDriver``: the host collector (gymnasium) and one jitted update per
-  iteration.
+- ``HostDriver``: the host collector (gymnasium, native MuJoCo) and one
+  jitted update per iteration.
 
 Both are a ``Driver``: they take and return the same ``RunState`` and
 metrics, and an iteration is the same ``rollout`` then ``update`` in both,
@@ -36,8 +36,11 @@ from sottac_jax.training.learner import HParams, IterationMetrics, LearnerSpec, 
 
 @flax.struct.dataclass
 class RunState:
-    """Everything one lane carries: its learner, its envs (``None`` when the host
-    steps them) and its hyperparameters."""
+    """Everything one lane carries: its learner, its envs and its hyperparameters.
+
+    Where the host steps the envs, ``env`` is their packed state as of the
+    last chunk (``HostCollector.env_state``) when they can be saved (native
+    MuJoCo), ``None`` when not (gymnasium)."""
 
     learner: LearnerState
     env: Any
@@ -232,7 +235,7 @@ class HostPrograms(NamedTuple):
 
 
 class HostDriver:
-    """Host-stepped environments (gymnasium): the host collector, one jitted update.
+    """Host-stepped environments (gymnasium, native MuJoCo): the host collector, one jitted update.
 
     Per iteration, for all lanes at once: the host steps every lane's envs
     for ``rollout_steps`` steps (one call of a jitted, lane-vmapped ``act``
@@ -291,6 +294,10 @@ class HostDriver:
         )
         return time.perf_counter() - start
 
+    def _env_state(self):
+        """Every lane's envs as ``RunState.env`` (all processes' lanes), or ``None`` where they cannot be saved."""
+        return processes.gather_lanes(self.collector.env_state()) if self.collector.saves_state else None
+
     def init(self, lanes: Lanes) -> RunState:
         """Fresh learners for the lanes and freshly seeded, reset training envs."""
         state = self._programs().init(lanes.hparams, lanes.keys)
@@ -298,27 +305,34 @@ class HostDriver:
         self._identity = collectors.lane_identity(*mine)
         # The envs are seeded from the lane's own key (its numpy SeedSequence), not a split of it.
         self.collector.reset(self._identity, mine.keys)
-        return RunState(learner=state, env=None, hparams=self.mesh.put(lanes.hparams))
+        return RunState(learner=state, env=self._env_state(), hparams=self.mesh.put(lanes.hparams))
 
     def state_shapes(self, lanes: Lanes) -> RunState:
-        """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners and
-        hyperparameters (a gymnasium env cannot be saved)."""
+        """The ``RunState`` of ``lanes`` as ``ShapeDtypeStruct`` s: the learners, the envs
+        where they can be saved, the hyperparameters."""
         learner_shapes = self._jitted.init.eval_shape(lanes.hparams, lanes.keys)
-        return RunState(learner=learner_shapes, env=None, hparams=_hparam_shapes(lanes))
+        env = self.collector.env_state_shape(lanes.keys.shape[0]) if self.collector.saves_state else None
+        return RunState(learner=learner_shapes, env=env, hparams=_hparam_shapes(lanes))
 
     def restore(self, lanes: Lanes, state: RunState) -> RunState:
-        """A saved ``RunState``'s learners back on the devices, with fresh training envs.
+        """A saved ``RunState`` back: the learners on the devices, the envs where they were saved.
 
-        The envs cannot be saved, so they are reset, seeded from the lane key
-        and the iteration reached (``env_seeds(key, n, TRAIN_STREAM, iteration)``):
-        the learners continue exactly, the episodes in progress are lost.
+        Envs that cannot be saved (gymnasium's) are reset instead, seeded from
+        the lane key and the iteration reached (``env_seeds(key, n,
+        TRAIN_STREAM, iteration)``): the learners continue exactly, the
+        episodes in progress are lost. Saved envs (native MuJoCo) continue
+        exactly, so the run is bit for bit the uninterrupted one.
         """
         ls = self.mesh.put(state.learner)
         mine = self._local(lanes)
         self._identity = collectors.lane_identity(*mine)
-        iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
-        self.collector.reset(self._identity, mine.keys, iteration=iteration)
-        return RunState(learner=ls, env=None, hparams=self.mesh.put(lanes.hparams))
+        if self.collector.saves_state:
+            self.collector.set_env_state(self._identity, np.asarray(state.env)[self.mesh.local_lanes(
+                lanes.keys.shape[0])])
+        else:
+            iteration = int(np.asarray(state.learner.iteration).reshape(-1)[0])
+            self.collector.reset(self._identity, mine.keys, iteration=iteration)
+        return RunState(learner=ls, env=state.env, hparams=self.mesh.put(lanes.hparams))
 
     def rollout(self, state: RunState) -> tuple[RunState, Transition, EpisodeStats]:
         """One batch of every lane: ``(state with its keys advanced, Transition [L, T, N, ...], EpisodeStats [L])``."""
@@ -342,7 +356,7 @@ class HostDriver:
             state, metrics = self.update(state, traj, ep)
             rows.append(metrics)
         stacked = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *processes.to_host(rows))
-        return state, IterationMetrics(*stacked)
+        return state.replace(env=self._env_state()), IterationMetrics(*stacked)
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         ls = state.learner
@@ -368,7 +382,7 @@ class HostDriver:
 
 def make_driver(config: TrainConfig, mesh: LaneMesh | None = None, num_workers: int | None = None) -> Driver:
     """The driver for ``config.env``'s family."""
-    spec = envs.get_spec(config.env)
+    spec = envs.get_spec(config.env, config.physics)
     env = spec.make()
     if spec.host:
         return HostDriver(config, env, mesh, num_workers=num_workers)

@@ -67,7 +67,7 @@ class LaneMesh:
     def for_config(cls, config, lanes: int | None = None, devices=None) -> "LaneMesh":
         """``for_lanes`` for a run of ``config``: ``lanes`` real lanes (default: one per seed)."""
         return cls.for_lanes(len(config.seeds) if lanes is None else lanes, devices,
-                             envs.get_spec(config.env).side_by_side)
+                             envs.get_spec(config.env, config.physics).side_by_side)
 
     @property
     def num_devices(self) -> int:
