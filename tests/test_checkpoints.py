@@ -96,8 +96,9 @@ def test_stopped_by_sigint_sigterm_and_kill_then_resumed_is_the_uninterrupted_ru
 
 
 @pytest.mark.slow
-def test_a_brax_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
-    args = ["--quiet", "--env", "reacher", "--method", "npg", "--seeds", "1", "2", "--num-envs", "4",
+def test_a_native_physics_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
+    """Reacher on native MuJoCo physics, its envs saved in every checkpoint: SIGINT, SIGTERM and SIGKILL."""
+    args = ["--quiet", "--env", "reacher", "--physics", "native", "--method", "npg", "--seeds", "1", "2", "--num-envs", "4",
             "--rollout-steps", "32", "--iterations-per-chunk", "2", "--eval-episodes", "2", "--eval-every", "2",
             "--final-eval-episodes", "16", "--total-steps", str(200 * 256)]
     ref = tmp_path / "ref"
@@ -390,6 +391,28 @@ def test_a_run_with_normalized_observations_resumes_bit_for_bit(normalized_refer
     assert exc.value.step == 5
     assert resume(run, progress=False, options=options)["status"] == "complete"
     _assert_same_run(run, normalized_reference)
+
+
+def test_a_native_physics_run_resumes_and_extends_bit_for_bit(tmp_path):
+    """Reacher on native MuJoCo physics: a checkpoint holds every lane's envs exactly (mid-episode: 32-step
+    rollouts of 50-step episodes), so a run interrupted and resumed is the uninterrupted run, and one
+    extended by ``resume(total_steps=...)`` is the longer run, byte for byte."""
+    from sottac_jax.defaults import default_config
+    from sottac_jax.runs.interrupts import RunInterrupted
+    from sottac_jax.runs.run import RunOptions, resume, run_experiment
+
+    fields = dict(NORMALIZED, total_steps=8 * 256, physics="native")
+    config, options = default_config("reacher", "npg", **fields), RunOptions(checkpoint_every=0)
+    ref, run, short = tmp_path / "ref", tmp_path / "run", tmp_path / "short"
+    run_experiment(config, ref, progress=False)
+    assert json.loads((ref / "config.json").read_text())["physics"] == "native"
+    with pytest.raises(RunInterrupted):
+        run_experiment(config, run, progress=False, progress_fn=_progress(3), options=options)
+    assert resume(run, progress=False, options=options)["status"] == "complete"
+    _assert_same_run(run, ref)
+    run_experiment(config.replace(total_steps=4 * 256), short, progress=False)
+    resume(short, total_steps=8 * 256, progress=False)
+    assert (short / "metrics.csv").read_bytes() == (ref / "metrics.csv").read_bytes()
 
 
 def test_the_streamed_metrics_hold_every_row_once_through_interrupts_and_resumes(normalized_reference, tmp_path):

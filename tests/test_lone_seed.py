@@ -12,6 +12,8 @@ from __future__ import annotations
 import csv
 import json
 
+import pytest
+
 from experiments import train as train_cli
 
 # Small, but a batch large enough (16 envs x 64 steps, a 32-32 critic on every sample) for a
@@ -26,9 +28,15 @@ def _rows(path, seed):
         return [r for r in csv.DictReader(f) if int(r["seed"]) == seed]
 
 
-def test_a_lone_seed_is_its_lane_in_a_two_seed_run(tmp_path):
-    assert train_cli.main(FLAGS + ["--seeds", "42", "--out", str(tmp_path / "one")]) == 0
-    assert train_cli.main(FLAGS + ["--seeds", "100", "42", "--out", str(tmp_path / "two")]) == 0
+# CartPole in the scan; Reacher on native MuJoCo physics, stepped by the host collector.
+ENVS = {"cartpole": [], "reacher": ["--env", "reacher", "--physics", "native", "--method", "npg"]}
+
+
+@pytest.mark.parametrize("env", list(ENVS))
+def test_a_lone_seed_is_its_lane_in_a_two_seed_run(tmp_path, env):
+    flags = FLAGS + ENVS[env]
+    assert train_cli.main(flags + ["--seeds", "42", "--out", str(tmp_path / "one")]) == 0
+    assert train_cli.main(flags + ["--seeds", "100", "42", "--out", str(tmp_path / "two")]) == 0
     alone, beside = _rows(tmp_path / "one", 42), _rows(tmp_path / "two", 42)
     assert len(alone) == 6 and all(r["eval_return"] for r in alone[1::2])
     # metrics.csv has no timing columns (those are timing.csv's): every column must agree.
