@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from sottac_jax.envs import native_physics
+from sottac_jax.envs import native_physics, tasks
 
 
 def _inputs(model, num_envs: int, steps: int, seed: int):
@@ -88,8 +88,8 @@ def mjx_rate(init, step, qpos, qvel, ctrl) -> float:
 def bench_env(env_id: str, num_envs: int, steps: int, repeats: int, threads: list[int]) -> None:
     env = native_physics.brax_env(env_id)
     frame_skip = int(env._n_frames)
-    models = {"": native_physics.model_with_sensors(env_id, env.sys),
-              " no sensors": native_physics.model_from_brax(env.sys)}
+    models = {"": native_physics.model_with_sensors(env_id),
+              " no sensors": tasks.load_model(env_id)[0]}
     qpos, qvel, ctrl = _inputs(models[""], num_envs, steps, seed=0)
     init, step, compile_s = mjx_program(env, qpos, qvel, ctrl)
     physics = {f"native nthread={n}{label}": native_physics.NativePhysics(model, frame_skip, num_envs, nthread=n)

@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sottac_jax.envs import native_physics
+from sottac_jax.envs import native_physics, tasks
 
 N_ENVS, N_STEPS = 3, 10
 # Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
@@ -64,7 +64,8 @@ def _mujoco_fields(d):
 def _trajectories(env_id):
     """One env's native and MJX trajectories from the same starts and controls."""
     env = native_physics.brax_env(env_id)
-    model = native_physics.model_with_sensors(env_id, env.sys)
+    model = native_physics.model_with_sensors(env_id)
+    assert native_physics.frame_skip(env_id) == int(env._n_frames)
     qpos, qvel, ctrl = _start(env_id, model, np.random.default_rng(0))
     init = jax.jit(jax.vmap(env.pipeline_init))
     step = jax.jit(jax.vmap(env.pipeline_step))
@@ -117,7 +118,7 @@ def test_native_is_mujocos_own_stepping(case):
 
 def test_sensors_change_nothing_in_the_dynamics(case):
     """The model with the fields' sensors steps bit for bit as brax's model without them."""
-    plain = native_physics.model_from_brax(case["env"].sys)
+    plain = tasks.load_model(case["env_id"])[0]  # brax's model and options, no sensors
     assert plain.nsensordata == 0 and case["model"].nsensordata > 0
     with native_physics.NativePhysics(plain, int(case["env"]._n_frames), N_ENVS, nthread=2) as phys:
         phys.reset(case["qpos"], case["qvel"])

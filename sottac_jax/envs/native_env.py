@@ -35,8 +35,7 @@ from sottac_jax.envs.native_physics import NativePhysics
 @functools.lru_cache(maxsize=None)
 def _model_and_frames(env_id: str):
     """brax's model of ``env_id`` with the native sensors, and its frame skip (built once per process)."""
-    env = native_physics.brax_env(env_id)
-    return native_physics.model_with_sensors(env_id, env.sys), int(env._n_frames)
+    return native_physics.model_with_sensors(env_id), native_physics.frame_skip(env_id)
 
 
 def _task(env_id: str, model):

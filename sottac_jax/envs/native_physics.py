@@ -1,10 +1,12 @@
 """brax's MuJoCo models stepped by MuJoCo's C engine, every env in one threaded call.
 
 ``NativePhysics.make("humanoid", num_envs=B)`` loads the MjModel brax's MJX
-env steps (``sys.mj_model``: the MJCF with brax's bodies fused) with the
+env steps (its MJCF with brax's bodies fused, as ``sys.mj_model``) with the
 solver options brax's env sets on its ``sys`` (``sys.mj_model`` is the model
 *before* them: humanoid's ``solver``, ``iterations``, ``ls_iterations``,
-``disableflags`` differ), and brax's frame skip (``n_frames``). One ``step``
+``disableflags`` differ; ``option_mismatches`` checks every option against
+brax's system, whose float options are float32), and brax's frame skip
+(``n_frames``). One ``step``
 is one env step of all ``B`` envs: ``mujoco.rollout`` on a persistent thread
 pool runs ``frame_skip`` physics steps per env with the control held, in C
 with the GIL released. Only physics lives here; a task's observation, reward
@@ -50,6 +52,7 @@ import mujoco.rollout
 import numpy as np
 from etils import epath
 
+from sottac_jax.envs import tasks
 from sottac_jax.envs.base import NATIVE_ENVS
 from sottac_jax.envs.brax_env import import_brax
 
@@ -80,27 +83,15 @@ def _options(brax_sys) -> dict:
     return out
 
 
-def _set_options(mj: mujoco.MjModel, brax_sys) -> mujoco.MjModel:
-    for name, value in _options(brax_sys).items():
-        current = getattr(mj.opt, name)
-        if isinstance(current, np.ndarray):
-            current[...] = np.asarray(value, dtype=current.dtype)
-        else:
-            setattr(mj.opt, name, type(current)(int(value) if isinstance(current, int) else float(value)))
-    return mj
-
-
-def model_from_brax(brax_sys) -> mujoco.MjModel:
-    """A copy of ``brax_sys.mj_model`` with every solver option of ``brax_sys.opt`` set on it."""
-    return _set_options(brax_sys.mj_model.__copy__(), brax_sys)
-
-
-def model_with_sensors(env_id: str, brax_sys) -> mujoco.MjModel:
-    """``model_from_brax`` with the sensors that give ``FIELDS`` appended: the MJCF of brax's env, its
-    bodies fused as ``brax.io.mjcf.load_mjmodel`` fuses them, through ``MjSpec``."""
+def model_with_sensors(env_id: str) -> mujoco.MjModel:
+    """brax's model of ``env_id`` with the sensors that give ``FIELDS`` appended: the MJCF of brax's env,
+    its bodies fused as ``brax.io.mjcf.load_mjmodel`` fuses them (through ``MjSpec``), with the solver
+    options brax's mjx env sets (``tasks.set_mjx_options``; ``option_mismatches`` checks them against
+    brax's own system). Built without JAX: under several processes brax's MJX system lives on the
+    first process's device, which the others cannot read."""
     from brax.io import mjcf
 
-    elem = ElementTree.fromstring((epath.resource_path("brax") / f"envs/assets/{env_id}.xml").read_text())
+    elem = ElementTree.fromstring(tasks.model_path(env_id).read_text())
     mjcf._fuse_bodies(elem)
     spec = mujoco.MjSpec.from_string(ElementTree.tostring(elem, encoding="unicode"))
     bodies = [b.name for b in spec.bodies]
@@ -115,11 +106,17 @@ def model_with_sensors(env_id: str, brax_sys) -> mujoco.MjModel:
             spec.add_sensor(name=f"native_qfrc_actuator_{joint.name}", type=_S.mjSENS_JOINTACTFRC,
                             objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=joint.name)
     mj = spec.compile()
-    base = brax_sys.mj_model
+    base, task = tasks.load_model(env_id)
     if (mj.nbody, mj.nq, mj.nv, mj.nu, mj.ngeom) != (base.nbody, base.nq, base.nv, base.nu, base.ngeom):
         raise RuntimeError(f"rebuilding brax's {env_id} model gave a different model (bodies, dofs, actuators or "
-                           "geoms differ from sys.mj_model): brax's MJCF loading changed")
-    return _set_options(mj, brax_sys)
+                           "geoms differ from brax.io.mjcf.load_mjmodel's): brax's MJCF loading changed")
+    return tasks.set_mjx_options(mj, task)
+
+
+def frame_skip(env_id: str) -> int:
+    """The physics steps of one env step of brax's ``env_id`` (its ``n_frames``)."""
+    base, task = tasks.load_model(env_id)
+    return int(task.n_frames)
 
 
 def option_mismatches(mj: mujoco.MjModel, brax_sys) -> list[str]:
@@ -133,7 +130,11 @@ def option_mismatches(mj: mujoco.MjModel, brax_sys) -> list[str]:
 
 
 def brax_env(env_id: str):
-    """brax's MJX env ``env_id`` (unwrapped), the definition native physics follows."""
+    """brax's MJX env ``env_id`` (unwrapped), the definition native physics follows.
+
+    MJX puts its model on ``jax.devices()[0]``, whatever the default device: under several
+    processes only the first can read it (``model_with_sensors`` does not need it).
+    """
     if env_id not in NATIVE_ENVS:
         raise ValueError(f"native physics has no port of brax env {env_id!r}; ported: {', '.join(NATIVE_ENVS)}")
     return import_brax().get_environment(env_id, backend="mjx")
@@ -199,8 +200,7 @@ class NativePhysics:
     @classmethod
     def make(cls, env_id: str, num_envs: int, nthread: int = 1) -> "NativePhysics":
         """The physics of brax's MJX env ``env_id`` (model, solver options, frame skip), with ``FIELDS``."""
-        env = brax_env(env_id)
-        return cls(model_with_sensors(env_id, env.sys), int(env._n_frames), num_envs, nthread)
+        return cls(model_with_sensors(env_id), frame_skip(env_id), num_envs, nthread)
 
     def close(self) -> None:
         self._rollout.close()
@@ -305,5 +305,5 @@ class NativePhysics:
         self._reset_done = True
 
 
-__all__ = ["FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "model_from_brax",
+__all__ = ["FIELDS", "NATIVE_ENVS", "NativePhysics", "brax_env", "frame_skip",
            "model_with_sensors", "option_mismatches"]

@@ -73,12 +73,19 @@ def load_model(name: str):
         raise ValueError(f"unknown task {name!r}; tasks: {', '.join(TASKS)}")
     model = mjcf.load_mjmodel(model_path(name))
     task = TASKS[name].from_model(model)
+    return set_mjx_options(model, task), task
+
+
+def set_mjx_options(model, task):
+    """``model`` with the solver options brax's mjx env of ``task`` sets on its system (``task.mjx_options``)."""
+    import mujoco
+
     for option, value in task.mjx_options:
         if isinstance(value, str):
             enum = mujoco.mjtSolver if value.startswith("mjSOL") else mujoco.mjtDisableBit
             value = int(getattr(enum, value))
         setattr(model.opt, option, value)
-    return model, task
+    return model
 
 
 def fields(task, data) -> dict[str, Any]:
@@ -400,4 +407,4 @@ class Humanoid:
 
 TASKS = {"reacher": Reacher, "humanoid": Humanoid}
 
-__all__ = ["TASKS", "Humanoid", "Reacher", "fields", "load_model", "model_path", "truncated"]
+__all__ = ["TASKS", "Humanoid", "Reacher", "fields", "load_model", "model_path", "set_mjx_options", "truncated"]

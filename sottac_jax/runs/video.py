@@ -176,9 +176,12 @@ def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.nd
     if isinstance(env, BraxEnv):
         return _brax_frames(env.env.sys, [s.pipeline_state for s in _jax_states(env, act, seed, steps)], env.name)
     if isinstance(env, NativeEnv):
-        from sottac_jax.envs.native_physics import brax_env
+        from types import SimpleNamespace
 
-        return _brax_frames(brax_env(env.env_id).sys, _native_states(env, act, seed, steps), env.name)
+        from sottac_jax.envs.native_physics import model_with_sensors
+
+        model = SimpleNamespace(mj_model=model_with_sensors(env.env_id))  # what brax's renderer reads of a system
+        return _brax_frames(model, _native_states(env, act, seed, steps), env.name)
     raise VideoError(f"{config.env} cannot be rendered: only gymnasium envs, gymnax CartPole-v1 and brax envs "
                      "have a renderer here")
 
