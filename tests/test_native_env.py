@@ -191,6 +191,7 @@ def _same_distribution(name: str, n: int):
     return r_nat, r_mjx, l_nat, l_mjx
 
 
+@pytest.mark.slow
 def test_reacher_episodes_are_mjxs():
     _same_distribution("reacher", 64)
 

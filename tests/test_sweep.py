@@ -71,10 +71,12 @@ def test_a_sweep_over_the_trust_region_and_gae_switches_is_each_points_train_run
 
 
 @pytest.mark.slow
-def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path):
-    """The same on MJX Reacher, the scan collector with the physics in the program."""
+@pytest.mark.parametrize("physics", ["mjx", "native"])
+def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path, physics):
+    """The same on Reacher: MJX (the scan collector, the physics in the program) and native MuJoCo
+    (the host collector)."""
     pytest.importorskip("brax")
-    config = default_config("reacher", "acgn2", seeds=(42, 100), num_envs=4, rollout_steps=50,
+    config = default_config("reacher", "acgn2", physics=physics, seeds=(42, 100), num_envs=4, rollout_steps=50,
                             iterations_per_chunk=2, total_steps=4 * 50 * 2 * 2, eval_episodes=4,
                             final_eval_episodes=16, eval_every=1)
     summary = run_sweep(config, {"max_kl": (0.003, 0.03)}, tmp_path / "sweep", progress=False)
