@@ -25,7 +25,8 @@ from sottac_jax.analysis import results_table
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.results_table", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="finished train run folders, one row each, in order")
-    p.add_argument("--recorded", metavar="FILE", help="a recorded JSON file instead of run folders")
+    p.add_argument("--recorded", metavar="FILE", help="a recorded JSON file: its rows of the methods no run "
+                   "folder gives")
     p.add_argument("--out", metavar="PAGE", help="the markdown page whose generated block is replaced")
     p.add_argument("--check", action="store_true", help="with --out: exit 1 if the page is not up to date")
     p.add_argument("--summary", nargs="+", metavar="PAGE", help="results pages: one line each, every method's "
@@ -36,8 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if (bool(args.runs) + bool(args.recorded) + bool(args.summary)) != 1:
-        parser.error("give run folders, --recorded FILE or --summary PAGE... (one of the three)")
+    if bool(args.runs or args.recorded) == bool(args.summary):
+        parser.error("give run folders and/or --recorded FILE, or --summary PAGE...")
     if args.summary and not args.out:
         parser.error("--summary needs --out PAGE (its links are relative to it)")
     if args.check and not args.out:
@@ -45,11 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.summary:
             body = results_table.summary_from_pages(args.summary, args.out)
-        elif args.recorded:
-            header, rows = results_table.read_recorded(args.recorded)
-            body = results_table.recorded_markdown(header, rows)
         else:
-            body = results_table.markdown([results_table.read_run(d) for d in args.runs])
+            header, recorded = results_table.read_recorded(args.recorded) if args.recorded else (None, [])
+            body = results_table.page_body([results_table.read_run(d) for d in args.runs], header, recorded)
     except (OSError, ValueError, KeyError) as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     if not args.out:

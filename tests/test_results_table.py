@@ -134,6 +134,24 @@ def test_the_command_writes_the_page_and_checks_it(few, tmp_path, capsys):
     assert "not up to date" in capsys.readouterr().err
 
 
+def test_a_recorded_row_fills_in_only_a_method_no_run_folder_gives(few, tmp_path):
+    """Run folders and a recorded file in one block: the folder's vanilla row supersedes the recorded
+    vanilla, the recorded npg stays under its heading, and the summary reads both back."""
+    recorded = tmp_path / "recorded.json"
+    rows = [dict(method=m, seeds=[1, 2, 3], finals=[f, f + 1, f + 2], budget_steps=100, machine="m",
+                 command=f"cmd {m}") for m, f in (("vanilla", 10.0), ("npg", 20.0))]
+    recorded.write_text(json.dumps(dict(env="cartpole", source="s.", regenerate="r.", rows=rows)))
+    page = tmp_path / "cartpole.md"
+    page.write_text("# CartPole\n")
+    assert command.main([str(few), "--recorded", str(recorded), "--out", str(page)]) == 0
+    text = page.read_text()
+    mine, theirs = text.split("**Recorded in earlier sessions")
+    assert [r["method"].split(" ")[0] for r in table_rows(mine)] == ["vanilla"]
+    assert [r["method"] for r in table_rows(theirs)] == ["npg"] and "cmd vanilla" not in text
+    assert [r.method for r in results_table.page_rows(page)] == ["vanilla", "npg"]
+    assert command.main([str(few), "--recorded", str(recorded), "--out", str(page), "--check"]) == 0
+
+
 def test_every_results_page_is_what_its_command_gives():
     """The env pages and the README's summary (made from the pages' own sources) are up to date."""
     for page in PAGES + [README]:

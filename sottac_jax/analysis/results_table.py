@@ -10,7 +10,8 @@ and ``<!-- end generated -->``; ``replace_block`` rewrites only that part.
 Measurements without a run folder (runs too long for the machine at hand)
 are kept as a *recorded* file: JSON with the same fields per row, the
 per-seed finals copied from the page that reported them. They render
-through the same functions under a heading that says so.
+through the same functions under a heading that says so; given with run
+folders, a recorded row fills in only a method no folder gives.
 """
 
 from __future__ import annotations
@@ -89,16 +90,20 @@ def read_run(out_dir) -> Row:
     if missing:
         raise ValueError(f"{out_dir}: summary.json has no final return for seeds {missing}")
     ours, theirs = config.to_dict(), default_config(config.env, config.method).to_dict()
-    changed = {k: ours[k] for k in ours if k not in ("env", "method", "seeds", "total_steps")
+    changed = {k: ours[k] for k in ours if k not in ("env", "method", "seeds", "total_steps", "physics")
                and _plain(ours[k]) != _plain(theirs[k])}
     command = [f"python -m experiments.train --env {config.env} --method {config.method}"]
+    if config.physics != "auto":  # the physics the run had, wherever the command runs again
+        command.append(f"--physics {config.physics}")
     if tuple(config.seeds) != tuple(theirs["seeds"]):
         command.append("--seeds " + " ".join(map(str, config.seeds)))
     if config.total_steps != theirs["total_steps"]:
         command.append(f"--total-steps {config.total_steps}")
     prov = summary.get("provenance", {})
     commits = "/".join(c[:7] for c in summary.get("commits", []) if c) or "?"
-    machine = f"{prov.get('cpu', summary.get('device', '?'))}, {prov.get('cpu_count', '?')} cores; code {commits}"
+    physics = f"{config.physics} physics; " if config.physics != "auto" else ""
+    machine = (f"{prov.get('cpu', summary.get('device', '?'))}, {prov.get('cpu_count', '?')} cores; {physics}"
+               f"code {commits}")
     return Row(env=config.env, method=config.method, seeds=tuple(config.seeds),
                finals=tuple(float(by_seed[s]) for s in config.seeds), budget_steps=int(summary["budget_steps"]),
                machine=machine, command=" ".join(command + _config_flags(changed)),
@@ -204,6 +209,21 @@ def recorded_markdown(header: dict, rows: list[Row]) -> str:
             f"kept: {header['source']} To regenerate: {header['regenerate']}\n\n" + markdown(rows))
 
 
+def not_run(runs: list[Row], recorded: list[Row]) -> list[Row]:
+    """The recorded rows of the methods no run folder gives (a run folder supersedes its method's record)."""
+    ran = {r.method for r in runs}
+    return [r for r in recorded if r.method not in ran]
+
+
+def page_body(runs: list[Row], header: dict | None = None, recorded: list[Row] = ()) -> str:
+    """The run folders' table, then the recorded rows of the other methods under their heading."""
+    rest = not_run(runs, list(recorded))
+    parts = [markdown(runs)] if runs else []
+    if rest:
+        parts.append(recorded_markdown(header, rest))
+    return "\n".join(parts)
+
+
 def block(command: str, body: str) -> str:
     """``body`` between the markers, the opening one naming the command that wrote it."""
     return f"<!-- generated: {command} -->\n{body}{END}\n"
@@ -236,9 +256,13 @@ def page_rows(page) -> list[Row]:
     if found is None:
         raise ValueError(f"{page} has no '<!-- generated: ... -->' block to read its sources from")
     words = shlex.split(found[1])[3:]  # after "python -m experiments.results_table"
+    recorded = []
     if "--recorded" in words:
-        return read_recorded(words[words.index("--recorded") + 1])[1]
-    return [read_run(w) for w in words[:words.index("--out")] if not w.startswith("--")]
+        at = words.index("--recorded")
+        recorded = read_recorded(words[at + 1])[1]
+        words = words[:at] + words[at + 2:]
+    runs = [read_run(w) for w in words[:words.index("--out")] if not w.startswith("--")]
+    return runs + not_run(runs, recorded)
 
 
 def _budget(steps: int) -> str:
