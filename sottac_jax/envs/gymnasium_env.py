@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from sottac_jax.envs.base import ActionSpace
+from sottac_jax.envs.host_vector import EnvRecipe, HostVectorEnv, default_num_workers
 
 
 def _gym():
@@ -131,8 +132,6 @@ class GymnasiumEnv:
 
     def recipe(self):
         """This env as plain data (``sottac_jax.envs.host_vector.EnvRecipe``), for the host vector env."""
-        from sottac_jax.envs.host_vector import EnvRecipe
-
         space = self.action_space
         return EnvRecipe(
             env_id=self.env_id,
@@ -162,7 +161,5 @@ class GymnasiumEnv:
 
     def vector_env(self, num_envs: int, num_workers: int | None = None):
         """``num_envs`` copies in a ``HostVectorEnv`` over ``num_workers`` processes (``None``: by the cores)."""
-        from sottac_jax.envs.host_vector import HostVectorEnv, default_num_workers
-
         workers = default_num_workers(num_envs) if num_workers is None else num_workers
         return HostVectorEnv(self, num_envs, workers)

@@ -29,6 +29,7 @@ import numpy as np
 
 from sottac_jax.envs import native_physics, tasks
 from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace
+from sottac_jax.envs.host_vector import StepResult, usable_cores
 from sottac_jax.envs.native_physics import NativePhysics
 
 
@@ -82,8 +83,6 @@ class NativeEnv:
 
     def vector_env(self, num_envs: int, num_workers: int | None = None) -> "NativeVectorEnv":
         """``num_envs`` envs stepped by ``num_workers`` C threads (default: one per usable core)."""
-        from sottac_jax.envs.host_vector import usable_cores
-
         return NativeVectorEnv(self, num_envs, usable_cores() if num_workers is None else num_workers)
 
 
@@ -115,8 +114,6 @@ class NativeVectorEnv:
 
     def step(self, actions):
         """``actions [num_envs, nu]`` -> ``StepResult`` (float32 observations and rewards)."""
-        from sottac_jax.envs.host_vector import StepResult
-
         obs, reward, terminated, truncated, final_obs = self._train.step(actions)
         return StepResult(obs=obs, reward=reward, terminated=terminated, truncated=truncated, final_obs=final_obs)
 

@@ -50,7 +50,6 @@ from xml.etree import ElementTree
 import mujoco
 import mujoco.rollout
 import numpy as np
-from etils import epath
 
 from sottac_jax.envs import tasks
 from sottac_jax.envs.base import NATIVE_ENVS
@@ -115,7 +114,7 @@ def model_with_sensors(env_id: str) -> mujoco.MjModel:
 
 def frame_skip(env_id: str) -> int:
     """The physics steps of one env step of brax's ``env_id`` (its ``n_frames``)."""
-    base, task = tasks.load_model(env_id)
+    _, task = tasks.load_model(env_id)
     return int(task.n_frames)
 
 

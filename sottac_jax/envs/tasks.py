@@ -66,7 +66,6 @@ def load_model(name: str):
     options (``task.mjx_options``); body indices and masses are the fused
     model's.
     """
-    import mujoco
     from brax.io import mjcf
 
     if name not in TASKS:

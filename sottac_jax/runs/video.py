@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,7 @@ from sottac_jax.envs.brax_env import BraxEnv
 from sottac_jax.envs.gymnasium_env import GymnasiumEnv
 from sottac_jax.envs.gymnax_env import GymnaxEnv
 from sottac_jax.envs.native_env import NativeEnv
+from sottac_jax.envs.native_physics import model_with_sensors
 from sottac_jax.training import learner
 from sottac_jax.training.learner import LearnerSpec, PolicyView
 
@@ -130,8 +132,6 @@ def _cartpole_frames(states) -> list[np.ndarray]:
 
 def _native_states(env: NativeEnv, act, seed: int, max_steps: int) -> list:
     """One episode of native physics (an evaluation env seeded with ``seed``), its ``(q, qd)`` per step."""
-    from types import SimpleNamespace
-
     vec = env.vector_env(1, 1)
     try:
         obs = vec.eval_reset([seed])
@@ -176,10 +176,6 @@ def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.nd
     if isinstance(env, BraxEnv):
         return _brax_frames(env.env.sys, [s.pipeline_state for s in _jax_states(env, act, seed, steps)], env.name)
     if isinstance(env, NativeEnv):
-        from types import SimpleNamespace
-
-        from sottac_jax.envs.native_physics import model_with_sensors
-
         model = SimpleNamespace(mj_model=model_with_sensors(env.env_id))  # what brax's renderer reads of a system
         return _brax_frames(model, _native_states(env, act, seed, steps), env.name)
     raise VideoError(f"{config.env} cannot be rendered: only gymnasium envs, gymnax CartPole-v1 and brax envs "
