@@ -83,11 +83,15 @@ def test_a_mesh_takes_as_many_devices_as_hold_two_real_lanes():
 
 
 def test_an_mjx_run_takes_one_cpu_device():
+    """MJX Humanoid keeps one device of two; CartPole and native-physics Humanoid (stepped on the host,
+    only the update on the devices) take both."""
     code = ("import sottac_jax, jax; from sottac_jax.training.lanes import LaneMesh; "
             "from sottac_jax.defaults import default_config; "
-            "print(LaneMesh.for_config(default_config('humanoid', 'trpo', seeds=tuple(range(8)))).num_devices, "
-            "LaneMesh.for_config(default_config('cartpole', 'acgn2', seeds=tuple(range(8)))).num_devices)")
-    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="2")).split() == ["1", "2"]
+            "mesh = lambda env, method, **kw: LaneMesh.for_config(default_config(env, method, seeds=tuple(range(8)), "
+            "**kw)).num_devices; "
+            "print(mesh('humanoid', 'trpo', physics='mjx'), mesh('cartpole', 'acgn2'), "
+            "mesh('humanoid', 'trpo', physics='native'))")
+    assert _run(code, env=_env(JAX_NUM_CPU_DEVICES="2")).split() == ["1", "2", "2"]
 
 
 def test_the_commands_give_a_gymnax_env_a_cpu_device_per_core(tmp_path):
