@@ -35,7 +35,8 @@ axes, ``framelinvel``, ``frameangvel``, ``subtreecom``, ``jointactuatorfrc``),
 which MuJoCo evaluates in each substep's forward pass before integrating:
 the sensors of the last substep are those fields (``cvel`` is recomposed from
 the body's linear and angular velocity, equal to MuJoCo's up to rounding),
-for about a tenth of the step's time (``experiments.bench_physics``'s ``no
+for about a fifth of the step's time (humanoid, 64 envs, 2 threads: 19.3 k
+against 24.1 k env-steps/s without them; ``experiments.bench_physics``'s ``no
 sensors`` rows). Sensors change nothing in the dynamics (tested bit for bit
 against the model without them). ``reset`` gives the fields of the reset
 state itself, after ``mj_forward``, as brax's ``pipeline_init`` does.
