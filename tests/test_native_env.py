@@ -30,7 +30,7 @@ def reacher():
 
 
 def test_the_registry_chooses_the_physics():
-    assert envs.resolve_physics("reacher") == "native"  # a CPU-only machine
+    assert envs.resolve_physics("reacher") == ("native" if jax.default_backend() == "cpu" else "mjx")
     assert envs.resolve_physics("humanoid", "mjx") == "mjx"
     assert envs.resolve_physics("cartpole") is None and envs.resolve_physics("brax:ant") == "mjx"
     native, mjx = envs.get_spec("reacher", "native"), envs.get_spec("reacher", "mjx")
@@ -185,7 +185,8 @@ def _same_distribution(name: str, n: int):
                             f"{r_mjx.mean():.3f} ± {r_mjx.std(ddof=1):.3f} over {n} episodes each (p = {p_return:.2g})"
     if np.ptp(np.concatenate([l_nat, l_mjx])) > 0:
         p_length = stats.ttest_ind(l_nat, l_mjx, equal_var=False).pvalue
-        assert p_length > 0.01, f"{name} lengths: native {l_nat.mean():.1f}, MJX {l_mjx.mean():.1f} (p = {p_length:.2g})"
+        assert p_length > 0.01, (f"{name} lengths: native {l_nat.mean():.1f}, MJX {l_mjx.mean():.1f} "
+                                 f"(p = {p_length:.2g})")
     else:
         assert (l_nat == LENGTH[name]).all() and (l_mjx == LENGTH[name]).all()
     return r_nat, r_mjx, l_nat, l_mjx

@@ -67,7 +67,7 @@ ENVS: dict[str, EnvSpec] = {
         policy="gaussian_mlp",
         return_threshold=None,
         side_by_side=False,
-        description="brax/MJX reacher, 50-step episodes (as gymnasium Reacher-v5)",
+        description="brax's reacher, 50-step episodes (as gymnasium Reacher-v5), on MJX or native MuJoCo",
         q_baseline_reason="every reward is negative (distance and control costs), so every Q is: "
         "Q̂ shifted so the batch minimum is 0",
     ),
@@ -79,7 +79,7 @@ ENVS: dict[str, EnvSpec] = {
         policy="gaussian_mlp",
         return_threshold=None,
         side_by_side=False,
-        description="brax/MJX humanoid, 1000-step episodes",
+        description="brax's humanoid, 1000-step episodes, on MJX or native MuJoCo",
         q_baseline_reason="+5 a step for staying upright makes Q mostly positive, but control costs "
         "and falls can push Q̂ below 0: Q̂ shifted so the batch minimum is 0",
     ),
@@ -157,8 +157,7 @@ def get_spec(name: str, physics: str | None = None) -> EnvSpec:
     the registered one (MJX), which is what validation and the env's shapes need."""
     spec = _base_spec(name)
     if physics is not None and resolve_physics(name, physics) == "native":
-        return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native",
-                                   description=spec.description.replace("brax/MJX", "native MuJoCo"))
+        return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native")
     return spec
 
 

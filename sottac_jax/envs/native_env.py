@@ -147,9 +147,6 @@ class NativeVectorEnv:
     def set_state(self, state) -> None:
         self._train.set_state(state)
 
-    def state_width(self) -> int:
-        return self._train.state_width()
-
     def close_eval(self):
         if self._eval is not None:
             self._eval.close()

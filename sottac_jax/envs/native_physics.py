@@ -231,13 +231,9 @@ class NativePhysics:
         return out
 
     def field_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Each field's shape per env, as ``step`` and ``reset`` give it."""
-        m = self.model
-        shapes = {"qpos": (m.nq,), "qvel": (m.nv,)}
-        if self._layout:
-            shapes.update(xpos=(m.nbody, 3), xquat=(m.nbody, 4), xipos=(m.nbody, 3), ximat=(m.nbody, 9),
-                          subtree_com=(m.nbody, 3), cvel=(m.nbody, 6), qfrc_actuator=(m.nv,))
-        return shapes
+        """Each field's shape per env, as ``step`` and ``reset`` give it (read off ``_fields``, which the
+        zero-filled buffers give before any reset)."""
+        return {name: value.shape[1:] for name, value in self._fields().items()}
 
     def _check(self, name: str, x, width: int) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
