@@ -245,19 +245,24 @@ class HostCollector:
             return self._compiled.eval_act[num_episodes]
         return self._jitted_eval_act(num_episodes)
 
-    def compile(self, hparams, view, step_keys, eval_episodes) -> None:
-        """Compile ``act`` and evaluation's ``act`` for these lane shapes (``ShapeDtypeStruct`` s)."""
+    def lower(self, hparams, view, step_keys, eval_episodes) -> dict:
+        """``{"act": lowered, ("eval_act", episodes): lowered, ...}``: ``act`` and evaluation's ``act``
+        for these lane shapes (``ShapeDtypeStruct`` s); ``set_compiled`` takes them compiled."""
         sds = jax.ShapeDtypeStruct
         lanes = step_keys.shape[0]
         key = sds((lanes,) + step_keys.shape[2:], step_keys.dtype)
         obs = sds((lanes, self.spec.num_envs, self.env.obs_dim), jnp.float32)
-        act = self._jitted.act.lower(hparams, view, obs, key).compile()
-        eval_act = {}
+        lowered = {"act": self._jitted.act.lower(hparams, view, obs, key)}
         for e in eval_episodes:
             obs_e = sds((lanes, 2 * e, self.env.obs_dim), jnp.float32)
             it, t = sds((lanes,), jnp.int32), sds((), jnp.int32)
-            eval_act[e] = self._jitted_eval_act(e).lower(hparams, view, key, it, t, obs_e).compile()
-        self._compiled = ActPrograms(act=act, eval_act=eval_act)
+            lowered[("eval_act", e)] = self._jitted_eval_act(e).lower(hparams, view, key, it, t, obs_e)
+        return lowered
+
+    def set_compiled(self, compiled: dict) -> None:
+        """Run the programs ``lower`` gave, compiled (``{name: compiled}``)."""
+        self._compiled = ActPrograms(act=compiled["act"],
+                                     eval_act={k[1]: v for k, v in compiled.items() if k != "act"})
 
     def batch_shapes(self, lanes: int) -> tuple[Transition, EpisodeStats]:
         """What ``rollout`` returns for ``lanes`` lanes, as ``ShapeDtypeStruct`` s:

@@ -30,7 +30,7 @@ from sottac_jax import envs
 from sottac_jax.config import TrainConfig
 from sottac_jax.training import collectors, learner, processes
 from sottac_jax.training.episodes import EpisodeStats, EvalMetrics, Transition
-from sottac_jax.training.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes
+from sottac_jax.training.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes, compile_all
 from sottac_jax.training.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView
 
 
@@ -182,7 +182,7 @@ class JaxDriver:
     def compile(self, lanes: Lanes) -> float:
         """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
         start = time.perf_counter()
-        programs = {name: low.compile() for name, low in self.lower(lanes).items()}
+        programs = compile_all(self.lower(lanes))
         self._compiled = JaxPrograms(init=programs.pop("init"), chunk=programs.pop("chunk"), evaluate=programs)
         return time.perf_counter() - start
 
@@ -276,7 +276,8 @@ class HostDriver:
         return self._jitted if self._compiled is None else self._compiled
 
     def compile(self, lanes: Lanes) -> float:
-        """Start the env workers; compile init, act, update and evaluation's act for ``lanes``."""
+        """Start the env workers; compile init, act, update and evaluation's act for ``lanes``
+        (side by side, ``compile_all``); the seconds it took."""
         start = time.perf_counter()
         jitted = self._jitted
         shapes = jitted.init.eval_shape(lanes.hparams, lanes.keys)
@@ -286,12 +287,13 @@ class HostDriver:
         traj, ep = self.collector.batch_shapes(lanes.keys.shape[0])
         step_keys = jitted.begin.eval_shape(shapes)[1]
         view = PolicyView(shapes.policy_params, shapes.obs_stats)
-        self.collector.compile(hp, view, step_keys, _eval_counts(self.config))
-        self._compiled = HostPrograms(
-            init=jitted.init.lower(lanes.hparams, lanes.keys).compile(),
-            begin=jitted.begin.lower(shapes).compile(),
-            update=jitted.update.lower(hp, shapes, traj, ep).compile(),
-        )
+        lowered = {("collector", name): low for name, low in
+                   self.collector.lower(hp, view, step_keys, _eval_counts(self.config)).items()}
+        lowered.update(init=jitted.init.lower(lanes.hparams, lanes.keys), begin=jitted.begin.lower(shapes),
+                       update=jitted.update.lower(hp, shapes, traj, ep))
+        programs = compile_all(lowered)
+        self.collector.set_compiled({k[1]: programs.pop(k) for k in list(programs) if k[0] == "collector"})
+        self._compiled = HostPrograms(**programs)
         return time.perf_counter() - start
 
     def _env_state(self):
