@@ -75,17 +75,24 @@ def test_results_markdown_has_a_row_per_claim_and_the_rule():
 
 @pytest.mark.slow
 def test_reproduce_quick_writes_the_figures_and_a_row_per_claim(tmp_path):
+    """The paper's quick grid on all four environments: both figures, each env's comparison tables, a
+    row per claim (claims 2 and 3 are reacher's and humanoid's), every run complete."""
     import json
 
     from experiments import reproduce
 
     out = tmp_path / "paper"
-    assert reproduce.main(["--quick", "--quiet", "--envs", "cartpole", "--out", str(out)]) == 0
+    assert reproduce.main(["--quick", "--quiet", "--out", str(out)]) == 0
     for name in ("figure1.png", "figure2.png", "RESULTS.md", "claims.json"):
         assert (out / name).exists(), name
     found = json.loads((out / "claims.json").read_text())["claims"]
-    assert {c["claim"] for c in found} == {1, 4, 5, 6}
+    assert {c["claim"] for c in found} == {1, 2, 3, 4, 5, 6}
+    assert {c["env"] for c in found if c["claim"] == 2} == {"reacher"}
+    assert {c["env"] for c in found if c["claim"] == 3} == {"humanoid"}
     text = (out / "RESULTS.md").read_text()
     assert text.count("\n| ") - 1 == len(found) and "2 per method" in text
-    for method in ("vanilla", "npg", "acgn1", "acgn2"):
-        assert json.loads((out / "cartpole" / method / "summary.json").read_text())["status"] == "complete"
+    for env in reproduce.ENVS:
+        for name in ("comparison.csv", "comparison.md", "comparison.json", "learning_curves.png", "runtime.png"):
+            assert (out / env / name).exists(), f"{env}/{name}"
+        for method in ("vanilla", "npg", "acgn1", "acgn2"):
+            assert json.loads((out / env / method / "summary.json").read_text())["status"] == "complete"
