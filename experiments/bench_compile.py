@@ -2,11 +2,11 @@
 
     python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1] [--pieces]
 
-A run of a gymnax or brax env compiles four programs (``JaxDriver``): init
-(a reset per env), the chunk (``iterations_per_chunk`` iterations of
-rollout, critic and actor, the env's step and reset inside), and one
-evaluation per episode count (periodic and final), each with the env's step
-and reset again. This lowers them (``JaxDriver.lower``) and compiles each
+A run of a gymnax or brax env compiles three programs (``JaxDriver``): init
+(the learners; no physics), the chunk (``iterations_per_chunk`` iterations
+of rollout, critic and actor, the env's one reset and one step inside), and
+the evaluation (every episode count of the run, in rounds; a reset and a
+step again). This lowers them (``JaxDriver.lower``) and compiles each
 with the persistent compilation cache off, and prints the seconds of each and their
 sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
 On several CPU devices (``JAX_NUM_CPU_DEVICES=2``) the run's mesh is used
@@ -16,6 +16,13 @@ lanes are padded as a run pads them.
 ``--pieces`` also compiles, each alone, the parts the chunk is made of:
 one batch's rollout (the env's step and bulk resets), the learner's update
 (critic and actor) and a reset of the envs alone.
+
+It also compiles, in the same process, the bare environment's batched
+reset-and-step loop (``bare_loop``: every lane's ``num_envs`` envs reset,
+then ``rollout_steps`` steps of uniform random actions with automatic
+resets, no learner) and the run's first compile as ``train`` does it
+(``driver.compile``: the programs side by side, ``compile_all``), and prints
+the ratio of the run's first compile to the bare loop's.
 """
 
 from __future__ import annotations
@@ -56,26 +63,70 @@ def main(argv: list[str] | None = None) -> int:
     driver = JaxDriver(config, envs.make_env(config.env))
     lanes = config_lanes(config).pad(driver.mesh.width(len(config.seeds)))
     seconds: dict[str, list[float]] = {}
+
+    def timed(name, fn):
+        start = time.perf_counter()
+        out = fn()
+        seconds.setdefault(name, []).append(time.perf_counter() - start)
+        return out
+
+    bare_name = f"bare env loop: reset, {config.rollout_steps} steps with auto-reset (lowered and compiled)"
     for _ in range(args.repeats):
         jax.clear_caches()  # so that a repeat compiles again rather than finds the programs
-        programs = dict(driver.lower(lanes))
+        timed(bare_name, lambda: bare_loop(driver.env, config.num_envs, config.rollout_steps, lanes.keys).compile())
+        jax.clear_caches()
+        programs = timed("the run's programs: lowered", lambda: dict(driver.lower(lanes)))
         if args.pieces:
             programs.update(_pieces(driver, lanes))
         for name, low in programs.items():
-            start = time.perf_counter()
-            low.compile()
-            label = name if isinstance(name, str) else f"evaluate {name}"
-            seconds.setdefault(label, []).append(time.perf_counter() - start)
+            timed(name if isinstance(name, str) else f"evaluate {name}", low.compile)
+        jax.clear_caches()
+        timed("first", lambda: JaxDriver(config, driver.env, driver.mesh).compile(lanes))
     med = {name: statistics.median(t) for name, t in seconds.items()}
     print(f"{config.env} / {config.method}: {len(config.seeds)} lanes on {driver.mesh.num_devices} device(s), "
           f"batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
-    print("| program | compile s |")
+    print("| program | s |")
     print("|---|---|")
+    first, bare = med.pop("first"), med.pop(bare_name)
     for name, t in med.items():
         print(f"| {name} | {t:.1f} |")
-    print(f"| all (the four programs) | {sum(t for name, t in med.items() if not name.startswith('piece')):.1f} |")
+    serial = sum(t for name, t in med.items() if not name.startswith("piece"))
+    print(f"| the run's programs lowered, then compiled one after another | {serial:.1f} |")
+    print(f"| **the run's first compile**, as train (lowered, compiled side by side: driver.compile) | {first:.1f} |")
+    print(f"| {bare_name} | {bare:.1f} |")
+    print(f"ratio, the run's first compile / the bare loop: {first / bare:.2f}x "
+          f"(lowered and compiled one after another: {serial / bare:.2f}x)")
     return 0
+
+
+def bare_loop(env, num_envs: int, steps: int, keys):
+    """The bare environment's batched reset-and-step loop, lowered over the lanes of ``keys [L, 2]``:
+    each lane resets ``num_envs`` envs and steps them ``steps`` times with uniform random actions
+    (automatic resets, ``env.step``); the returns' sum is the output, so nothing is dropped."""
+    import jax
+    import jax.numpy as jnp
+
+    space = env.action_space
+
+    def lane(key):
+        k_reset, k_act, k_env = jax.random.split(key, 3)
+        state, _ = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+        if space.discrete:
+            actions = jax.random.randint(k_act, (steps, num_envs), 0, space.num_actions)
+        else:
+            actions = jax.random.uniform(k_act, (steps, num_envs, space.action_dim), minval=jnp.asarray(space.low),
+                                         maxval=jnp.asarray(space.high))
+
+        def body(state, xs):
+            action, step_keys = xs
+            out = jax.vmap(env.step)(step_keys, state, action)
+            return out.state, out.reward.sum()
+
+        _, rewards = jax.lax.scan(body, state, (actions, jax.random.split(k_env, (steps, num_envs))))
+        return rewards.sum()
+
+    return jax.jit(jax.vmap(lane)).lower(jax.ShapeDtypeStruct(keys.shape, keys.dtype))
 
 
 def _pieces(driver, lanes) -> dict:
@@ -91,7 +142,7 @@ def _pieces(driver, lanes) -> dict:
     rollout = jax.vmap(lambda s: collectors.scan_rollout(spec, s.hparams, env, s.learner, s.env, s.learner.key))
     _, traj, ep = jax.eval_shape(rollout, shapes)
     update = jax.vmap(functools.partial(learner.update, spec))
-    reset = jax.vmap(lambda k: collectors.scan_reset(spec, env, k))
+    reset = jax.vmap(lambda k: jax.vmap(env.reset)(jax.random.split(k, spec.num_envs)))
     keys = jax.ShapeDtypeStruct(lanes.keys.shape, lanes.keys.dtype)
     return {
         "piece: rollout (step, bulk resets)": jax.jit(rollout).lower(shapes),

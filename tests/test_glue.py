@@ -138,7 +138,7 @@ def _init(lane, seed=0):
 
     key = jax.random.PRNGKey(seed)
     return _State(learner.init(lane.spec, lane.hp, key),
-                  collectors.scan_reset(lane.spec, lane.env, jax.random.split(key, 5)[2]))
+                  collectors.scan_start(lane.spec, lane.env))
 
 
 def _rollout(lane, state, seed=1):
@@ -161,6 +161,21 @@ def _evaluate(lane, state, episodes):
     from sottac_jax.training import collectors
 
     return collectors.scan_evaluate(lane.spec, lane.hp, lane.env, state.learner, episodes)
+
+
+def _round_returns(lane, state, per_round, max_rounds, rounds):
+    """``[R, 2, E]``: rounds of ``E`` sampled and ``E`` greedy episodes."""
+    from sottac_jax.training import collectors
+
+    return np.asarray(collectors.scan_round_returns(lane.spec, lane.hp, lane.env, state.learner, per_round,
+                                                    max_rounds, jnp.asarray(rounds, jnp.int32)))
+
+
+def _by_kind(returns, episodes):
+    """``[2n]``: the first ``n`` sampled then the first ``n`` greedy episodes of ``[R, 2, E]``."""
+    from sottac_jax.training import collectors
+
+    return collectors.round_returns(returns, episodes, np)
 
 
 def _policy_params(state):
@@ -374,6 +389,23 @@ def test_evaluation_counts_every_reward_up_to_the_episode_end(env, per_episode):
     ev = _evaluate(trainer, state, 4)
     assert float(ev.stochastic_return) == per_episode
     assert float(ev.greedy_return) == per_episode
+
+
+def test_evaluation_rounds_share_starts_and_extend_one_another():
+    """A return here depends only on the start (the reset's draw: terminated after 3 steps, 6, or
+    truncated at 5, 15), so a round's sampled and greedy episodes must give the same returns."""
+    trainer = _learner(_config(), CountingEnv(terminate_choices=(3, 0)))
+    state = _init(trainer)
+    one = _round_returns(trainer, state, 16, 3, 1)
+    two = _round_returns(trainer, state, 16, 3, 2)
+    np.testing.assert_array_equal(two[:, 0], two[:, 1])  # sampled and greedy from the same starts
+    assert set(np.unique(two[:2])) == {6.0, 15.0}
+    np.testing.assert_array_equal(one[0], two[0])  # one round is the first of two
+    assert not one[1:].any() and not two[2].any()  # rounds not run stay zero
+    assert not np.array_equal(two[0], two[1])  # a round draws its own starts
+    flat = _by_kind(two, 20)  # 20 episodes: round 0's 16, then 4 of round 1
+    np.testing.assert_array_equal(flat[:20], np.concatenate([two[0, 0], two[1, 0, :4]]))
+    np.testing.assert_array_equal(flat[20:], np.concatenate([two[0, 1], two[1, 1, :4]]))
 
 
 # -- a non-finite solve ---------------------------------------------------------------

@@ -17,7 +17,7 @@ from sottac_jax import envs
 from sottac_jax.defaults import default_config
 from sottac_jax.runs.grid import seed_lanes
 from sottac_jax.runs.run import NonFiniteError, run_experiment
-from sottac_jax.training import collectors, learner
+from sottac_jax.training import learner
 from sottac_jax.training.drivers import JaxDriver
 from sottac_jax.training.lanes import LaneMesh, config_lanes
 from sottac_jax.training.learner import HParams, LearnerSpec
@@ -93,16 +93,16 @@ def test_rollout_keeps_termination_and_truncation_apart():
                            "max_episode_steps": 20})
     spec, hp = LearnerSpec.from_config(config, env), HParams.from_config(config)
     state = learner.init(spec, hp, jax.random.PRNGKey(0))
-    carry = collectors.scan_reset(spec, env, jax.random.PRNGKey(3))
+    env_state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), config.num_envs))
     traj = []
     key = jax.random.PRNGKey(1)
     for _ in range(45):
         key, k_act, k_env = jax.random.split(key, 3)
         noise = spec.make_policy(hp).noise(k_act, (config.num_envs,))
-        action = learner.act(spec, hp, state, carry.obs, noise)
-        out = jax.vmap(env.step)(jax.random.split(k_env, config.num_envs), carry.state, action)
-        traj.append((carry.obs, out))
-        carry = carry._replace(state=out.state, obs=out.obs)
+        action = learner.act(spec, hp, state, obs, noise)
+        out = jax.vmap(env.step)(jax.random.split(k_env, config.num_envs), env_state, action)
+        traj.append((obs, out))
+        env_state, obs = out.state, out.obs
     truncated = np.array([o.truncated for _, o in traj])
     terminated = np.array([o.terminated for _, o in traj])
     assert truncated.any(), "a 20-step limit must truncate within 45 steps"
@@ -207,6 +207,37 @@ def test_chunk_does_not_recompile():
         state, _ = driver.chunk(state)  # a compiled program: a new trace would raise
     assert int(state.learner.iteration[0]) == 3 * config.iterations_per_chunk
     assert jnp.all(state.learner.env_steps == 3 * config.iterations_per_chunk * config.batch_size)
+
+
+def test_one_evaluation_program_serves_every_episode_count():
+    """A run compiles init, the chunk and one evaluation; the periodic and the final episode counts
+    both run that evaluation (no compile), and the periodic episodes are the final's first round."""
+    config = default_config("cartpole", "acgn1", **TINY)  # 4 episodes periodic, 16 final
+    lanes = config_lanes(config, [1, 2])
+    driver = JaxDriver(config, envs.make_env("cartpole"), LaneMesh())
+    assert set(driver.lower(lanes)) == {"init", "chunk", "evaluate"}
+    driver.compile(lanes)
+    state, _ = driver.chunk(driver.init(lanes))
+    compiles = []
+
+    def listener(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        periodic = driver.episode_returns(state, 4)
+        final = driver.episode_returns(state, 16)
+        ev = driver.evaluate(state, 16)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    assert periodic.shape == (2, 8) and final.shape == (2, 32)
+    np.testing.assert_array_equal(periodic[:, :4], final[:, :4])  # sampled
+    np.testing.assert_array_equal(periodic[:, 4:], final[:, 16:20])  # greedy
+    np.testing.assert_allclose(ev.stochastic_return, final[:, :16].mean(axis=1), rtol=1e-6)
+    np.testing.assert_allclose(ev.greedy_return, final[:, 16:].mean(axis=1), rtol=1e-6)
+    assert not np.array_equal(final[:, :4], final[:, 4:8])  # a later round starts afresh
 
 
 def test_cli_help_shows_the_defaults_of_the_env_and_method_given(capsys):

@@ -7,7 +7,7 @@ Two collectors, one contract: a rollout gives ``Transition [T, N, ...]`` and
 ``learner.eval_actions`` (observation normalisation included); a collector
 only steps environments.
 
-- The scan collector (``scan_reset``, ``scan_rollout``, ``scan_evaluate``):
+- The scan collector (``scan_start``, ``scan_rollout``, ``scan_round_returns``):
   pure, unbatched (one lane) functions for a ``JaxEnv`` (gymnax, brax/MJX),
   stepped inside ``lax.scan``.
 - ``HostCollector``: the envs of every lane stepped on the host — gymnasium's
@@ -26,7 +26,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sottac_jax.envs.base import auto_reset
 from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, env_seeds
 from sottac_jax.training import learner
 from sottac_jax.training.episodes import (
@@ -57,20 +56,30 @@ def _zero_stats(xp=jnp, shape=()) -> EpisodeStats:
 # -- the scan collector (JaxEnv) -------------------------------------------------------
 
 
-def scan_reset(spec: LearnerSpec, env, key: chex.PRNGKey) -> EnvCarry:
-    """``num_envs`` freshly reset envs from the lane's collector key."""
+def scan_start(spec: LearnerSpec, env) -> EnvCarry:
+    """``num_envs`` envs at an episode's start, not yet reset: the rollout resets an env where
+    its episode length is 0 (``scan_rollout``), so init needs no physics of its own.
+
+    The state is zeros of ``env.reset``'s shapes and dtypes (it is never read);
+    the episode counters are zeros."""
     n = spec.num_envs
-    env_state, obs = jax.vmap(env.reset)(jax.random.split(key, n))
-    return EnvCarry(
-        state=env_state,
-        obs=obs,
-        episodes=EpisodeCarry(jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32)),
-    )
+    shapes = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), n))
+    state, obs = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    return EnvCarry(state=state, obs=obs,
+                    episodes=EpisodeCarry(jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32)))
 
 
 def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
                  key: chex.PRNGKey) -> tuple[EnvCarry, Transition, EpisodeStats]:
-    """``rollout_steps`` steps of ``num_envs`` envs from ``carry`` with ``state``'s policy."""
+    """``rollout_steps`` steps of ``num_envs`` envs from ``carry`` with ``state``'s policy.
+
+    A step first resets the envs at an episode's start (episode length 0:
+    fresh from ``scan_start``, or their episode ended at the step before),
+    then acts and steps them without reset (``env.transition``): the one
+    reset and the one step of the physics in the program, shared by the
+    first step of a run and every automatic reset. ``EnvCarry`` keeps an
+    ended episode's final state and observation until that reset.
+    """
     horizon, n = spec.rollout_steps, spec.num_envs
     policy = spec.make_policy(hp)
     # All of the rollout's randomness is drawn here, [T, N, ...] at once: on
@@ -79,19 +88,23 @@ def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
     k_noise, k_env, k_reset = jax.random.split(key, 3)
     noise = policy.noise(k_noise, (horizon, n))
     env_keys = jax.random.split(k_env, (horizon, n))
-    fresh = jax.vmap(jax.vmap(env.reset))(jax.random.split(k_reset, (horizon, n))) if env.bulk_reset else None
+    reset_keys = jax.random.split(k_reset, (horizon, n))
+    # Cheap resets are drawn for every step in bulk; an MJX reset (a forward pass) is made in the step.
+    fresh = jax.vmap(jax.vmap(env.reset))(reset_keys) if env.bulk_reset else None
 
     def step(loop, xs):
         carry, ep = loop
-        noise_t, keys_t, fresh_t = xs
-        action = learner.act(spec, hp, state, carry.obs, noise_t)
-        if env.bulk_reset:
-            out = jax.vmap(auto_reset)(jax.vmap(env.transition)(keys_t, carry.state, action), *fresh_t)
-        else:
-            out = jax.vmap(env.step)(keys_t, carry.state, action)
+        noise_t, keys_t, reset_keys_t, fresh_t = xs
+        if fresh_t is None:
+            fresh_t = jax.vmap(env.reset)(reset_keys_t)
+        start = carry.episodes.episode_length == 0
+        env_state, obs = jax.tree.map(lambda f, c: jnp.where(_rows(start, c), f, c).astype(c.dtype), fresh_t,
+                                      (carry.state, carry.obs))
+        action = learner.act(spec, hp, state, obs, noise_t)
+        out = jax.vmap(env.transition)(keys_t, env_state, action)
         episodes, ep = count_step(carry.episodes, ep, out.reward, out.terminated, out.truncated, jnp)
         transition = Transition(
-            obs=carry.obs,
+            obs=obs,
             action=action,
             reward=out.reward,
             terminated=out.terminated,
@@ -99,47 +112,87 @@ def scan_rollout(spec: LearnerSpec, hp: HParams, env, state, carry: EnvCarry,
             next_obs=out.final_obs,
             time_index=carry.episodes.episode_length,
         )
-        return (EnvCarry(state=out.state, obs=out.obs, episodes=episodes), ep), transition
+        # The carry keeps the reset's dtypes (brax's step can return wider ones).
+        stepped = jax.tree.map(lambda c, x: x.astype(c.dtype), carry.state, out.state)
+        return (EnvCarry(state=stepped, obs=out.obs, episodes=episodes), ep), transition
 
-    (carry, ep), traj = jax.lax.scan(step, (carry, _zero_stats()), (noise, env_keys, fresh))
+    xs = (noise, env_keys, reset_keys if fresh is None else None, fresh)
+    (carry, ep), traj = jax.lax.scan(step, (carry, _zero_stats()), xs)
     return carry, traj, ep
 
 
+def _rows(mask: chex.Array, x: chex.Array) -> chex.Array:
+    """``mask [N]`` broadcast over the trailing axes of ``x [N, ...]``."""
+    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+
+
+def eval_rounds(config, num_episodes: int | None = None) -> tuple[int, int]:
+    """``(episodes per round, rounds)`` of evaluation: rounds of ``config.eval_episodes`` episodes,
+    as many as ``num_episodes`` needs (default: the most a run evaluates, periodic or final)."""
+    per_round = config.eval_episodes
+    n = max(config.eval_episodes, config.final_eval_episodes) if num_episodes is None else num_episodes
+    return per_round, -(-n // per_round)
+
+
 def scan_evaluate(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> EvalMetrics:
-    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy (``scan_episode_returns``)."""
-    return eval_result(scan_episode_returns(spec, hp, env, state, num_episodes), num_episodes, jnp)
+    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy, in one round
+    (``scan_round_returns``)."""
+    returns = scan_round_returns(spec, hp, env, state, num_episodes, 1, jnp.ones((), jnp.int32))
+    return eval_result(round_returns(returns, num_episodes), num_episodes, jnp)
 
 
-def scan_episode_returns(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> jax.Array:
-    """Returns ``[2E]`` of ``E = num_episodes`` fresh episodes: sampled, then greedy from the same starts.
+def round_returns(returns, num_episodes: int, xp: Any = jnp):
+    """``returns [..., R, 2, E]`` (``scan_round_returns``) as ``[..., 2n]`` for ``n = num_episodes``:
+    the first ``n`` sampled episodes (round by round), then the first ``n`` greedy ones."""
+    lead = returns.shape[:-3]
+    by_kind = xp.swapaxes(returns, -3, -2).reshape(lead + (2, -1))[..., :num_episodes]
+    return by_kind.reshape(lead + (2 * num_episodes,))
 
-    Both sets run side by side in one loop, each episode to its end or to
-    ``max_episode_steps``; the loop stops when every episode has ended.
-    The keys depend only on the lane's ``eval_key`` and iteration.
+
+def scan_round_returns(spec: LearnerSpec, hp: HParams, env, state, episodes_per_round: int, max_rounds: int,
+                       rounds: chex.Array) -> jax.Array:
+    """Returns ``[R, 2, E]`` (``R = max_rounds``, ``E = episodes_per_round``) of ``rounds <= R`` rounds
+    of fresh episodes: in each, ``E`` sampled and ``E`` greedy episodes from the same ``E`` starts;
+    the rows of rounds not run are zeros.
+
+    ``rounds`` is an argument of the program, not a constant: one evaluation
+    program serves every episode count of a run (periodic and final), with
+    one reset and one step of the physics. A round's episodes run side by
+    side, each to its end or to ``max_episode_steps``; the round ends when
+    every one has ended. The keys depend only on the lane's ``eval_key``,
+    its iteration and the round, so a run's periodic evaluation is the first
+    round of a final one at the same iteration.
     """
     policy = spec.make_policy(hp)
+    e, steps = episodes_per_round, env.max_episode_steps
     key = jax.random.fold_in(state.eval_key, state.iteration)
-    k_reset, k_noise, k_env = jax.random.split(key, 3)
-    n, steps = 2 * num_episodes, env.max_episode_steps
-    env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-    # Drawn in bulk for the longest episode, as in the rollout.
-    noise = policy.noise(k_noise, (steps, n))
-    env_keys = jax.random.split(k_env, (steps, n))
 
-    def cond(loop):
-        t, _, _, _, alive = loop
-        return (t < steps) & jnp.any(alive)
+    def one_round(r, out):
+        k_reset, k_noise, k_env = jax.random.split(jax.random.fold_in(key, r), 3)
+        starts = jax.random.split(k_reset, e)
+        env_state, obs = jax.vmap(env.reset)(jnp.concatenate([starts, starts]))
+        # Drawn in bulk for the longest episode, as in the rollout.
+        noise = policy.noise(k_noise, (steps, 2 * e))
+        env_keys = jax.random.split(k_env, (steps, 2 * e))
 
-    def body(loop):
-        t, env_state, obs, total, alive = loop
-        action = learner.eval_actions(spec, hp, state, obs, noise[t], num_episodes)
-        # No resets: an ended episode is masked out until every one has ended.
-        out = jax.vmap(env.transition)(env_keys[t], env_state, action)
-        total, alive = count_eval_step(total, alive, out.reward, out.terminated, out.truncated, jnp)
-        return t + 1, out.state, out.obs, total, alive
+        def cond(loop):
+            t, _, _, _, alive = loop
+            return (t < steps) & jnp.any(alive)
 
-    init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((n,), jnp.float32), jnp.ones((n,), bool))
-    return jax.lax.while_loop(cond, body, init)[3]
+        def body(loop):
+            t, env_state, obs, total, alive = loop
+            action = learner.eval_actions(spec, hp, state, obs, noise[t], e)
+            # No resets: an ended episode is masked out until every one has ended.
+            out = jax.vmap(env.transition)(env_keys[t], env_state, action)
+            stepped = jax.tree.map(lambda c, x: x.astype(c.dtype), env_state, out.state)
+            total, alive = count_eval_step(total, alive, out.reward, out.terminated, out.truncated, jnp)
+            return t + 1, stepped, out.obs, total, alive
+
+        init = (jnp.zeros((), jnp.int32), env_state, obs, jnp.zeros((2 * e,), jnp.float32), jnp.ones((2 * e,), bool))
+        total = jax.lax.while_loop(cond, body, init)[3]
+        return out.at[r].set(total.reshape(2, e))
+
+    return jax.lax.fori_loop(0, rounds, one_round, jnp.zeros((max_rounds, 2, e), jnp.float32))
 
 
 # -- the host collector (gymnasium) ----------------------------------------------------

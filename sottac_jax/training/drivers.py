@@ -29,7 +29,7 @@ import numpy as np
 from sottac_jax import envs
 from sottac_jax.config import TrainConfig
 from sottac_jax.training import collectors, learner, processes
-from sottac_jax.training.episodes import EpisodeStats, EvalMetrics, Transition
+from sottac_jax.training.episodes import EpisodeStats, EvalMetrics, Transition, eval_result
 from sottac_jax.training.lanes import LaneMesh, LaneProgram, Lanes, LoweredLanes, compile_all
 from sottac_jax.training.learner import HParams, IterationMetrics, LearnerSpec, LearnerState, PolicyView
 
@@ -94,11 +94,6 @@ class Driver(Protocol):
         """Stop whatever the driver started (env workers)."""
 
 
-def _collector_key(key):
-    # The learner uses the other four of these five (learner.init).
-    return jax.random.split(key, 5)[2]
-
-
 def _hparam_shapes(lanes: Lanes) -> HParams:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), lanes.hparams)
 
@@ -111,13 +106,20 @@ def _eval_counts(config) -> list[int]:
 class JaxPrograms(NamedTuple):
     """A ``JaxDriver``'s programs of a run: traced on their first call, or compiled for one set of lanes."""
 
-    init: LaneProgram
-    chunk: LaneProgram
-    evaluate: dict[int, LaneProgram]  # by episode count
+    init: LaneProgram  # (hparams, keys) -> RunState; no physics (``collectors.scan_start``)
+    chunk: LaneProgram  # RunState -> (RunState, metrics [L, K])
+    returns: dict[int, LaneProgram]  # (RunState, rounds) -> returns [L, R, 2, E], by R
 
 
 class JaxDriver:
-    """Environments stepped inside the jitted scan (gymnax, brax/MJX)."""
+    """Environments stepped inside the jitted scan (gymnax, brax/MJX).
+
+    A run compiles three programs and the physics twice: init has none (the
+    first rollout step resets the envs), the chunk one reset and one step
+    (``collectors.scan_rollout``), and one evaluation program serves every
+    episode count (``collectors.scan_round_returns``: rounds of
+    ``eval_episodes`` episodes, the number of rounds an argument).
+    """
 
     def __init__(self, config: TrainConfig, env, mesh: LaneMesh | None = None):
         self.config = config
@@ -130,7 +132,7 @@ class JaxDriver:
             hp, key = args
             return RunState(
                 learner=learner.init(spec, hp, key),
-                env=collectors.scan_reset(spec, env, _collector_key(key)),
+                env=collectors.scan_start(spec, env),
                 hparams=hp,
             )
 
@@ -146,44 +148,45 @@ class JaxDriver:
         def chunk(state: RunState):
             return jax.lax.scan(lambda s, _: update_lane(*rollout_lane(s)), state, None, length=k)
 
-        self._eval_lane = lambda state, n: collectors.scan_evaluate(spec, state.hparams, env, state.learner, n)
         # Lanes initialise one after another (lax.map, not vmap): on jaxlib 0.10 the
         # orthogonal initialisers' batched QRs run side by side and can deadlock
         # XLA:CPU's intra-op thread pool (every worker waits in ParallelBatchMap).
         self._jitted = JaxPrograms(
             init=self.mesh.jit(lambda hp, keys: jax.lax.map(init_lane, (hp, keys)), (True, True)),
             chunk=self.mesh.jit(jax.vmap(chunk), (True,), donate_argnums=0),
-            evaluate={},
+            returns={},
         )
         self._compiled: JaxPrograms | None = None
         self._rollout = self.mesh.jit(jax.vmap(rollout_lane), (True,))
         self._update = self.mesh.jit(jax.vmap(update_lane), (True, True, True))
-        self._returns: dict[int, LaneProgram] = {}
 
-    def _jitted_evaluate(self, num_episodes: int) -> LaneProgram:
-        if num_episodes not in self._jitted.evaluate:
-            fn = jax.vmap(functools.partial(self._eval_lane, n=num_episodes))
-            self._jitted.evaluate[num_episodes] = self.mesh.jit(fn, (True,))
-        return self._jitted.evaluate[num_episodes]
+    def _jitted_returns(self, max_rounds: int) -> LaneProgram:
+        if max_rounds not in self._jitted.returns:
+            spec, env, per_round = self.spec, self.env, self.config.eval_episodes
+            fn = jax.vmap(lambda s, rounds: collectors.scan_round_returns(spec, s.hparams, env, s.learner, per_round,
+                                                                          max_rounds, rounds), in_axes=(0, None))
+            self._jitted.returns[max_rounds] = self.mesh.jit(fn, (True, False))
+        return self._jitted.returns[max_rounds]
 
     def _programs(self) -> JaxPrograms:
         return self._jitted if self._compiled is None else self._compiled
 
-    def lower(self, lanes: Lanes) -> dict[str | int, LoweredLanes]:
-        """``{"init", "chunk", episodes: LoweredLanes}``: the programs a run compiles for ``lanes``,
-        one evaluation per episode count (periodic and final)."""
+    def lower(self, lanes: Lanes) -> dict[str, LoweredLanes]:
+        """``{"init", "chunk", "evaluate": LoweredLanes}``: the programs a run compiles for ``lanes``,
+        one evaluation for every episode count it evaluates (periodic and final)."""
         shapes = self.state_shapes(lanes)
-        lowered = {"init": self._jitted.init.lower(lanes.hparams, lanes.keys),
-                   "chunk": self._jitted.chunk.lower(shapes)}
-        for n in _eval_counts(self.config):
-            lowered[n] = self._jitted_evaluate(n).lower(shapes)
-        return lowered
+        rounds = jax.ShapeDtypeStruct((), np.int32)
+        return {"init": self._jitted.init.lower(lanes.hparams, lanes.keys),
+                "chunk": self._jitted.chunk.lower(shapes),
+                "evaluate": self._jitted_returns(collectors.eval_rounds(self.config)[1]).lower(shapes, rounds)}
 
     def compile(self, lanes: Lanes) -> float:
-        """Compile init, the chunk and both evaluations for ``lanes``; the seconds it took."""
+        """Compile init, the chunk and the evaluation for ``lanes`` (side by side); the seconds it took."""
         start = time.perf_counter()
         programs = compile_all(self.lower(lanes))
-        self._compiled = JaxPrograms(init=programs.pop("init"), chunk=programs.pop("chunk"), evaluate=programs)
+        max_rounds = collectors.eval_rounds(self.config)[1]
+        self._compiled = JaxPrograms(init=programs["init"], chunk=programs["chunk"],
+                                     returns={max_rounds: programs["evaluate"]})
         return time.perf_counter() - start
 
     def init(self, lanes: Lanes) -> RunState:
@@ -210,17 +213,20 @@ class JaxDriver:
         return self._programs().chunk(state)
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
-        if self._compiled is not None and num_episodes in self._compiled.evaluate:
-            return self._compiled.evaluate[num_episodes](state)
-        return self._jitted_evaluate(num_episodes)(state)
+        """Every lane's mean return over ``num_episodes`` fresh episodes, sampled and greedy (numpy)."""
+        return eval_result(self.episode_returns(state, num_episodes), num_episodes, np)
 
-    def episode_returns(self, state: RunState, num_episodes: int) -> jax.Array:
-        """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages)."""
-        if num_episodes not in self._returns:
-            spec, env = self.spec, self.env
-            fn = jax.vmap(lambda s: collectors.scan_episode_returns(spec, s.hparams, env, s.learner, num_episodes))
-            self._returns[num_episodes] = self.mesh.jit(fn, (True,))
-        return self._returns[num_episodes](state)
+    def episode_returns(self, state: RunState, num_episodes: int) -> np.ndarray:
+        """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages),
+        from rounds of ``eval_episodes`` episodes (``collectors.scan_round_returns``): the run's compiled
+        evaluation wherever it holds that many rounds, a program with more rounds otherwise."""
+        rounds = collectors.eval_rounds(self.config, num_episodes)[1]
+        compiled = self._compiled.returns if self._compiled is not None else {}
+        fitting = [r for r in compiled if r >= rounds]
+        program = compiled[min(fitting)] if fitting else self._jitted_returns(
+            max(rounds, collectors.eval_rounds(self.config)[1]))
+        returns = processes.to_host(program(state, np.asarray(rounds, np.int32)))
+        return collectors.round_returns(returns, num_episodes, np)
 
     def close(self):
         pass
