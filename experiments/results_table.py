@@ -3,6 +3,7 @@
     python -m experiments.results_table docs/results/run-records/cartpole/* --out docs/results/cartpole.md
     python -m experiments.results_table --recorded docs/results/recorded/humanoid.json --out docs/results/humanoid.md
     python -m experiments.results_table --summary docs/results/{cartpole,lunarlander,reacher,humanoid}.md --out README.md
+    python -m experiments.results_table --measure docs/results/cartpole.md docs/results/reacher.md
 
 Without ``--out`` the table is printed. With it, only the page's block
 between ``<!-- generated: ... -->`` and ``<!-- end generated -->`` is
@@ -10,12 +11,21 @@ replaced (a page without one gets it under its title); ``--check`` writes
 nothing and exits 1 when the page's block is not what the runs give.
 ``--summary PAGE...`` makes one line per results page instead (each method's
 mean ± std), read again from the sources each page's marker names.
+``--measure PAGE...`` measures pages again: every run record a page's marker
+names is run again by its row's own command (``train`` at today's defaults,
+with what the record changed), each into a fresh folder under ``--work``;
+when every run has completed, their ``summary.json`` and ``config.json``
+replace the records' and each page is written again by its marker's command
+(a failed run changes no record). The README's summary is then made again
+with ``--summary``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -31,12 +41,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true", help="with --out: exit 1 if the page is not up to date")
     p.add_argument("--summary", nargs="+", metavar="PAGE", help="results pages: one line each, every method's "
                    "mean ± std (the README's table)")
+    p.add_argument("--measure", nargs="+", metavar="PAGE", help="results pages to measure again: each run record "
+                   "run again by its row's command, the records replaced and the pages written again")
+    p.add_argument("--work", default="runs/measure", metavar="DIR",
+                   help="with --measure: where the new runs' folders go (default: %(default)s)")
     return p
+
+
+def _marker_argv(page) -> list[str]:
+    found = results_table.START.search(Path(page).read_text())
+    return shlex.split(found[1])[3:]
+
+
+def measure(parser, pages: list[str], work: str) -> int:
+    """``--measure``: run every record of ``pages`` again, then replace the records and write the pages."""
+    plan = []
+    try:
+        for page in pages:
+            plan += [(page, *job) for job in results_table.measure_commands(page, Path(work) / Path(page).stem)]
+    except (OSError, ValueError, KeyError) as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
+    taken = [str(folder) for *_, folder in plan if folder.exists()]
+    if taken:
+        parser.exit(2, f"{parser.prog}: error: run folders already exist (a run would resume them): "
+                       f"{', '.join(taken)}; remove them or give another --work\n")
+    package_root = str(Path(__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+    for k, (page, record, argv, folder) in enumerate(plan, 1):
+        cmd = [sys.executable, "-m", "experiments.train", *argv, "--out", str(folder)]
+        print(f"[{k}/{len(plan)}] {page}: {record} <- python -m experiments.train "
+              f"{shlex.join(argv + ['--out', str(folder)])}", flush=True)
+        if subprocess.run(cmd, env=env).returncode != 0:
+            parser.exit(2, f"{parser.prog}: error: the run for {record} failed; no record was changed\n")
+    for _, record, _, folder in plan:
+        results_table.copy_record(folder, record)
+    for page in pages:
+        if main(_marker_argv(page)) != 0:
+            return 2
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.measure:
+        if args.runs or args.recorded or args.summary or args.out or args.check:
+            parser.error("--measure takes results pages only (their markers name the runs and the page)")
+        return measure(parser, args.measure, args.work)
     if bool(args.runs or args.recorded) == bool(args.summary):
         parser.error("give run folders and/or --recorded FILE, or --summary PAGE...")
     if args.summary and not args.out:

@@ -56,7 +56,8 @@ def test_the_table_gives_the_summarys_finals_with_the_sample_std(run_dir):
         "method", "final return, mean ± std", "median", "IQM [95 % CI]", "seeds", "final per seed",
         "budget (steps per seed)", "machine, code", "command"))
     mean, std = (num(v) for v in mean_std.split(" ± "))
-    assert mean == pytest.approx(round(finals.mean(), 1)) and std == pytest.approx(round(finals.std(ddof=1), 1))
+    # Within half of the last digit shown (a mean on a .x5 boundary rounds by its last bit).
+    assert abs(mean - finals.mean()) <= 0.05 + 1e-9 and abs(std - finals.std(ddof=1)) <= 0.05 + 1e-9
     assert num(median) == pytest.approx(round(float(np.median(finals)), 1))
     value, low, high = (num(v) for v in re.match(r"(\S+) \[(\S+), (\S+)\]", iqm).groups())
     assert value == pytest.approx(round(float(sps.trim_mean(finals, 0.25)), 1)) and low <= value <= high
@@ -150,6 +151,30 @@ def test_a_recorded_row_fills_in_only_a_method_no_run_folder_gives(few, tmp_path
     assert [r["method"] for r in table_rows(theirs)] == ["npg"] and "cmd vanilla" not in text
     assert [r.method for r in results_table.page_rows(page)] == ["vanilla", "npg"]
     assert command.main([str(few), "--recorded", str(recorded), "--out", str(page), "--check"]) == 0
+
+
+def test_measure_runs_each_record_again_by_its_own_command_and_writes_the_page(run_dir, tmp_path, capsys):
+    """A record whose finals were overwritten comes back with the real ones: its row's command, run
+    again, gives the run's numbers (same code, config and seeds), and the page is written from them."""
+    record = tmp_path / "records" / "vanilla"
+    shutil.copytree(run_dir, record)
+    real = [s["final_return"] for s in json.loads((run_dir / "summary.json").read_text())["seeds"]]
+    summary = json.loads((record / "summary.json").read_text())
+    for s in summary["seeds"]:
+        s["final_return"] = 123.0
+    (record / "summary.json").write_text(json.dumps(summary))
+    page = tmp_path / "cartpole.md"
+    page.write_text("# CartPole\n")
+    assert command.main([str(record), "--out", str(page)]) == 0
+    assert "**123.0 ± 0.0**" in page.read_text()
+    work = tmp_path / "work"
+    assert command.main(["--measure", str(page), "--work", str(work)]) == 0
+    assert [s["final_return"] for s in json.loads((record / "summary.json").read_text())["seeds"]] == real
+    assert "123.0" not in page.read_text() and (work / "cartpole" / "0-vanilla" / "metrics.csv").exists()
+    assert command.main([str(record), "--out", str(page), "--check"]) == 0
+    with pytest.raises(SystemExit) as exit_info:  # its folder exists: a run would resume it, so nothing runs
+        command.main(["--measure", str(page), "--work", str(work)])
+    assert exit_info.value.code == 2 and "already exist" in capsys.readouterr().err
 
 
 def test_every_results_page_is_what_its_command_gives():

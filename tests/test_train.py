@@ -238,6 +238,11 @@ def test_one_evaluation_program_serves_every_episode_count():
     np.testing.assert_allclose(ev.stochastic_return, final[:, :16].mean(axis=1), rtol=1e-6)
     np.testing.assert_allclose(ev.greedy_return, final[:, 16:].mean(axis=1), rtol=1e-6)
     assert not np.array_equal(final[:, :4], final[:, 4:8])  # a later round starts afresh
+    # A lane evaluates as it does among any number of others: at four lanes (the two, twice) the
+    # program gave one greedy episode a step longer under vmap.
+    wide = config_lanes(config, [1, 2, 1, 2])
+    other = JaxDriver(config, envs.make_env("cartpole"), LaneMesh())
+    np.testing.assert_array_equal(other.episode_returns(other.chunk(other.init(wide))[0], 16)[:2], final)
 
 
 def test_cli_help_shows_the_defaults_of_the_env_and_method_given(capsys):

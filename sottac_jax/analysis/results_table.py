@@ -249,20 +249,51 @@ def replace_block(page: str, command: str, body: str) -> str:
     return page[:starts[0].start()] + new + after.removeprefix("\n")
 
 
-def page_rows(page) -> list[Row]:
-    """The rows of a results page, read again from the sources its marker's command names
-    (run folders, or ``--recorded FILE``), relative to the working directory as the command is."""
+def page_sources(page) -> tuple[list[str], str | None]:
+    """``(run folders, recorded file or None)`` that a results page's marker names, as written there
+    (relative to the working directory the command runs in)."""
     found = START.search(Path(page).read_text())
     if found is None:
         raise ValueError(f"{page} has no '<!-- generated: ... -->' block to read its sources from")
     words = shlex.split(found[1])[3:]  # after "python -m experiments.results_table"
-    recorded = []
+    recorded = None
     if "--recorded" in words:
         at = words.index("--recorded")
-        recorded = read_recorded(words[at + 1])[1]
+        recorded = words[at + 1]
         words = words[:at] + words[at + 2:]
-    runs = [read_run(w) for w in words[:words.index("--out")] if not w.startswith("--")]
+    if "--summary" in words:
+        raise ValueError(f"{page}'s block is a summary of pages, not a table of runs")
+    return [w for w in words[:words.index("--out")] if not w.startswith("--")], recorded
+
+
+def page_rows(page) -> list[Row]:
+    """The rows of a results page, read again from the sources its marker's command names
+    (run folders, or ``--recorded FILE``), relative to the working directory as the command is."""
+    folders, recorded_file = page_sources(page)
+    recorded = read_recorded(recorded_file)[1] if recorded_file else []
+    runs = [read_run(w) for w in folders]
     return runs + not_run(runs, recorded)
+
+
+RECORD_FILES = ("summary.json", "config.json")  # what a run record keeps of a run folder
+
+
+def measure_commands(page, work_dir) -> list[tuple[Path, list[str], Path]]:
+    """``(record, train argv, run folder)`` for each run record of ``page``: its row's own command
+    (``Row.command``, the run at today's defaults with what the record changed), run into a fresh
+    folder under ``work_dir``."""
+    out = []
+    for i, record in enumerate(page_sources(page)[0]):
+        row = read_run(record)
+        argv = shlex.split(row.command)[3:]  # after "python -m experiments.train"
+        out.append((Path(record), argv, Path(work_dir) / f"{i}-{row.method}"))
+    return out
+
+
+def copy_record(run_folder, record) -> None:
+    """A run folder's ``RECORD_FILES`` over a run record's."""
+    for name in RECORD_FILES:
+        (Path(record) / name).write_bytes((Path(run_folder) / name).read_bytes())
 
 
 def _budget(steps: int) -> str:

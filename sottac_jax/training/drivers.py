@@ -163,8 +163,19 @@ class JaxDriver:
     def _jitted_returns(self, max_rounds: int) -> LaneProgram:
         if max_rounds not in self._jitted.returns:
             spec, env, per_round = self.spec, self.env, self.config.eval_episodes
-            fn = jax.vmap(lambda s, rounds: collectors.scan_round_returns(spec, s.hparams, env, s.learner, per_round,
-                                                                          max_rounds, rounds), in_axes=(0, None))
+
+            def lane(s: RunState, rounds):
+                return collectors.scan_round_returns(spec, s.hparams, env, s.learner, per_round, max_rounds, rounds)
+
+            if self.mesh.devices[0].platform == "cpu":
+                # Lane after lane (lax.map): under vmap, XLA:CPU gave a lane's evaluation differently at
+                # some lane counts (CartPole: 4 lanes against 2, 3, 6 and 8, one greedy episode a step
+                # longer), so a sweep's lane was not its run alone. Measured on CartPole's defaults
+                # (6 lanes): 16.8 against 7.6 ms per periodic evaluation.
+                def fn(states: RunState, rounds):
+                    return jax.lax.map(lambda s: lane(s, rounds), states)
+            else:  # an accelerator runs the lanes side by side
+                fn = jax.vmap(lane, in_axes=(0, None))
             self._jitted.returns[max_rounds] = self.mesh.jit(fn, (True, False))
         return self._jitted.returns[max_rounds]
 
