@@ -1,4 +1,4 @@
-"""Where a scan-driven run's first compile goes: each of its programs, compiled alone.
+"""Where a scan-driven run's first compile goes, against the bare env loop's.
 
     python -m experiments.bench_compile [--env reacher] [--method acgn2] [--seeds 42 100] [--repeats 1] [--pieces]
 
@@ -6,9 +6,9 @@ A run of a gymnax or brax env compiles three programs (``JaxDriver``): init
 (the learners; no physics), the chunk (``iterations_per_chunk`` iterations
 of rollout, critic and actor, the env's one reset and one step inside), and
 the evaluation (every episode count of the run, in rounds; a reset and a
-step again). This lowers them (``JaxDriver.lower``) and compiles each
-with the persistent compilation cache off, and prints the seconds of each and their
-sum (what ``train`` spends, one after another); ``--repeats`` gives medians.
+step again). This lowers them (``JaxDriver.lower``, timed) and compiles each
+alone with the persistent compilation cache off, and prints the seconds of
+each and their sum; ``--repeats`` gives medians.
 On several CPU devices (``JAX_NUM_CPU_DEVICES=2``) the run's mesh is used
 (``LaneMesh.for_config``: as many devices as hold two lanes each), each program
 is compiled once and loaded for the other devices (``device_copies``), and the
