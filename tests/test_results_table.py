@@ -84,6 +84,13 @@ def few(run_dir, tmp_path) -> Path:
     return out
 
 
+def test_the_machine_column_keeps_a_dirty_trees_mark(few):
+    summary = json.loads((few / "summary.json").read_text())
+    summary["commits"] = ["0123456789abcdef+dirty", "fedcba9876543210"]
+    (few / "summary.json").write_text(json.dumps(summary))
+    assert results_table.read_run(few).machine.endswith("code 0123456+dirty/fedcba9")
+
+
 def test_below_five_seeds_the_iqm_and_interval_are_left_out_and_the_table_says_why(few):
     summary = json.loads((few / "summary.json").read_text())
     text = results_table.markdown([results_table.read_run(few)])

@@ -100,7 +100,8 @@ def read_run(out_dir) -> Row:
     if config.total_steps != theirs["total_steps"]:
         command.append(f"--total-steps {config.total_steps}")
     prov = summary.get("provenance", {})
-    commits = "/".join(c[:7] for c in summary.get("commits", []) if c) or "?"
+    # A short commit, with "+dirty" kept where the tree had uncommitted changes when the run started.
+    commits = "/".join(c[:7] + c[len(c.split("+")[0]):] for c in summary.get("commits", []) if c) or "?"
     physics = f"{config.physics} physics; " if config.physics != "auto" else ""
     machine = (f"{prov.get('cpu', summary.get('device', '?'))}, {prov.get('cpu_count', '?')} cores; {physics}"
                f"code {commits}")
