@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.pieces:
             programs.update(_pieces(driver, lanes))
         for name, low in programs.items():
-            timed(name if isinstance(name, str) else f"evaluate {name}", low.compile)
+            timed(name, low.compile)
         jax.clear_caches()
         timed("first", lambda: JaxDriver(config, driver.env, driver.mesh).compile(lanes))
     med = {name: statistics.median(t) for name, t in seconds.items()}

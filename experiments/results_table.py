@@ -48,11 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _marker_argv(page) -> list[str]:
-    found = results_table.START.search(Path(page).read_text())
-    return shlex.split(found[1])[3:]
-
-
 def measure(parser, pages: list[str], work: str) -> int:
     """``--measure``: run every record of ``pages`` again, then replace the records and write the pages."""
     plan = []
@@ -76,7 +71,7 @@ def measure(parser, pages: list[str], work: str) -> int:
     for _, record, _, folder in plan:
         results_table.copy_record(folder, record)
     for page in pages:
-        if main(_marker_argv(page)) != 0:
+        if main(results_table.marker_argv(page)) != 0:
             return 2
     return 0
 

@@ -160,7 +160,11 @@ def _update(lane, state, traj, ep):
 def _evaluate(lane, state, episodes):
     from sottac_jax.training import collectors
 
-    return collectors.scan_evaluate(lane.spec, lane.hp, lane.env, state.learner, episodes)
+    from sottac_jax.training.episodes import eval_result
+
+    returns = collectors.scan_round_returns(lane.spec, lane.hp, lane.env, state.learner, episodes, 1,
+                                            jnp.ones((), jnp.int32))
+    return eval_result(collectors.round_returns(returns, episodes), episodes, jnp)
 
 
 def _round_returns(lane, state, per_round, max_rounds, rounds):

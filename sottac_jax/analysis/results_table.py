@@ -250,13 +250,18 @@ def replace_block(page: str, command: str, body: str) -> str:
     return page[:starts[0].start()] + new + after.removeprefix("\n")
 
 
-def page_sources(page) -> tuple[list[str], str | None]:
-    """``(run folders, recorded file or None)`` that a results page's marker names, as written there
-    (relative to the working directory the command runs in)."""
+def marker_argv(page) -> list[str]:
+    """The arguments of the ``results_table`` command a page's marker names (``ValueError`` without one)."""
     found = START.search(Path(page).read_text())
     if found is None:
         raise ValueError(f"{page} has no '<!-- generated: ... -->' block to read its sources from")
-    words = shlex.split(found[1])[3:]  # after "python -m experiments.results_table"
+    return shlex.split(found[1])[3:]  # after "python -m experiments.results_table"
+
+
+def page_sources(page) -> tuple[list[str], str | None]:
+    """``(run folders, recorded file or None)`` that a results page's marker names, as written there
+    (relative to the working directory the command runs in)."""
+    words = marker_argv(page)
     recorded = None
     if "--recorded" in words:
         at = words.index("--recorded")

@@ -126,19 +126,11 @@ def _rows(mask: chex.Array, x: chex.Array) -> chex.Array:
     return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
 
 
-def eval_rounds(config, num_episodes: int | None = None) -> tuple[int, int]:
-    """``(episodes per round, rounds)`` of evaluation: rounds of ``config.eval_episodes`` episodes,
-    as many as ``num_episodes`` needs (default: the most a run evaluates, periodic or final)."""
-    per_round = config.eval_episodes
+def eval_rounds(config, num_episodes: int | None = None) -> int:
+    """Rounds of ``config.eval_episodes`` episodes that ``num_episodes`` need (default: the most a
+    run evaluates, periodic or final)."""
     n = max(config.eval_episodes, config.final_eval_episodes) if num_episodes is None else num_episodes
-    return per_round, -(-n // per_round)
-
-
-def scan_evaluate(spec: LearnerSpec, hp: HParams, env, state, num_episodes: int) -> EvalMetrics:
-    """Mean return of ``num_episodes`` fresh episodes, sampled and greedy, in one round
-    (``scan_round_returns``)."""
-    returns = scan_round_returns(spec, hp, env, state, num_episodes, 1, jnp.ones((), jnp.int32))
-    return eval_result(round_returns(returns, num_episodes), num_episodes, jnp)
+    return -(-n // config.eval_episodes)
 
 
 def round_returns(returns, num_episodes: int, xp: Any = jnp):

@@ -189,13 +189,13 @@ class JaxDriver:
         rounds = jax.ShapeDtypeStruct((), np.int32)
         return {"init": self._jitted.init.lower(lanes.hparams, lanes.keys),
                 "chunk": self._jitted.chunk.lower(shapes),
-                "evaluate": self._jitted_returns(collectors.eval_rounds(self.config)[1]).lower(shapes, rounds)}
+                "evaluate": self._jitted_returns(collectors.eval_rounds(self.config)).lower(shapes, rounds)}
 
     def compile(self, lanes: Lanes) -> float:
         """Compile init, the chunk and the evaluation for ``lanes`` (side by side); the seconds it took."""
         start = time.perf_counter()
         programs = compile_all(self.lower(lanes))
-        max_rounds = collectors.eval_rounds(self.config)[1]
+        max_rounds = collectors.eval_rounds(self.config)
         self._compiled = JaxPrograms(init=programs["init"], chunk=programs["chunk"],
                                      returns={max_rounds: programs["evaluate"]})
         return time.perf_counter() - start
@@ -231,11 +231,11 @@ class JaxDriver:
         """``[L, 2E]``: each lane's fresh episodes' returns, sampled then greedy (what ``evaluate`` averages),
         from rounds of ``eval_episodes`` episodes (``collectors.scan_round_returns``): the run's compiled
         evaluation wherever it holds that many rounds, a program with more rounds otherwise."""
-        rounds = collectors.eval_rounds(self.config, num_episodes)[1]
+        rounds = collectors.eval_rounds(self.config, num_episodes)
         compiled = self._compiled.returns if self._compiled is not None else {}
         fitting = [r for r in compiled if r >= rounds]
         program = compiled[min(fitting)] if fitting else self._jitted_returns(
-            max(rounds, collectors.eval_rounds(self.config)[1]))
+            max(rounds, collectors.eval_rounds(self.config)))
         returns = processes.to_host(program(state, np.asarray(rounds, np.int32)))
         return collectors.round_returns(returns, num_episodes, np)
 
