@@ -2,7 +2,7 @@
 
     python -m experiments.reproduce                                   # 4 envs x 4 methods x the paper's 5 seeds
     python -m experiments.reproduce --envs cartpole lunarlander --seeds 1 2 3 4 5 6 7 8 9 10
-    python -m experiments.reproduce --quick                           # 2 seeds, one chunk per run
+    python -m experiments.reproduce --quick                           # 2 seeds, one iteration per run
 
 Each environment is one ``experiments.compare`` under ``--out/<env>``, at
 the (env, method) defaults and their budgets times ``--budget-scale``. Run
@@ -25,6 +25,10 @@ from experiments.cli import Parser, add_compile_cache_flag, run_or_exit, use_com
 PROG = "python -m experiments.reproduce"
 ENVS = ("cartpole", "lunarlander", "reacher", "humanoid")
 QUICK_SEEDS = (1, 2)
+# --quick checks the pipeline, not the methods: one iteration per run (a chunk of one), the final
+# evaluation at the periodic one's episode count, each phase timed once.
+QUICK = dict(iterations_per_chunk=1, final_eval_episodes=16)
+QUICK_PHASE_REPEATS = 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--budget-scale", type=float, default=1.0,
                         help="multiplies every default budget (default 1.0); runs are whole chunks")
     parser.add_argument("--quick", action="store_true",
-                        help=f"seeds {' '.join(map(str, QUICK_SEEDS))} and one chunk per run: checks the pipeline")
+                        help=f"seeds {' '.join(map(str, QUICK_SEEDS))}, one iteration per run, 16 final episodes, "
+                             "each phase timed once: checks the pipeline")
     parser.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     add_compile_cache_flag(parser)
@@ -64,7 +69,7 @@ def grid_configs(args) -> dict[str, dict]:
     for env in args.envs:
         out[env] = {}
         for method in PAPER_METHODS:
-            base = default_config(env, method)
+            base = default_config(env, method, **(QUICK if args.quick else {}))
             steps = 1 if args.quick else max(1, round(base.total_steps * args.budget_scale))
             out[env][method] = base.replace(seeds=seeds, total_steps=steps).validate()
     return out
@@ -83,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     use_compile_cache(args)
     again = f"the same command with --out {out} (complete runs are kept, the unfinished one resumed)"
-    code, claims = run_or_exit(PROG, out, lambda: reproduce.reproduce(configs, out, progress=not args.quiet),
+    code, claims = run_or_exit(PROG, out, lambda: reproduce.reproduce(
+        configs, out, progress=not args.quiet, phase_repeats=QUICK_PHASE_REPEATS if args.quick else 5),
                                again=again)
     if claims is None:
         return code

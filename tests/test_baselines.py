@@ -357,7 +357,8 @@ def test_linear_policy_on_continuous_actions_is_refused():
 
 @pytest.mark.parametrize("method, overrides, steps, threshold", [
     ("trpo", {}, 49_152, 150.0),
-    ("trpo", dict(critic_target="lambda_return", value_norm=True), 49_152, 150.0),
+    pytest.param("trpo", dict(critic_target="lambda_return", value_norm=True), 49_152, 150.0,
+                 marks=pytest.mark.slow),  # the critic's options are checked value by value in the default suite
     ("ppo", dict(policy="mlp"), 49_152, 150.0),
 ])
 def test_new_methods_learn_cartpole(method, overrides, steps, threshold):

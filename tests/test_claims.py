@@ -73,7 +73,6 @@ def test_results_markdown_has_a_row_per_claim_and_the_rule():
     assert {c["claim"] for c in found} == {1, 3, 4, 5, 6}
 
 
-@pytest.mark.slow
 def test_reproduce_quick_writes_the_figures_and_a_row_per_claim(tmp_path):
     """The paper's quick grid on all four environments: both figures, each env's comparison tables, a
     row per claim (claims 2 and 3 are reacher's and humanoid's), every run complete."""

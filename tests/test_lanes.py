@@ -115,6 +115,7 @@ def _check_runs_agree(config, tmp_path):
     assert wide == narrow
 
 
+@pytest.mark.slow  # the default suite has a sweep's 8 lanes against runs of 2 (test_sweep)
 def test_cartpole_runs_agree_across_widths(tmp_path):
     """A whole run (rollout and update in one jitted chunk) with LunarLander's batch shape."""
     config = default_config(

@@ -3,12 +3,15 @@
 From the same state and controls, the native (C, float64) and MJX (XLA,
 float32) trajectories of brax's ``reacher`` and ``humanoid`` agree for the
 first 10 env steps; they part later (float32 against float64, then chaos once
-the humanoid falls). Measured here over 10 env steps, 3 envs, random controls
-(max |native − MJX| over the steps; humanoid, then reacher): qpos 4.6e-6,
-1.8e-7; qvel 6.6e-4, 1.1e-6; xpos 5.3e-7, 1.2e-8; xquat 1.2e-6, 7.9e-8; xipos
-6.4e-7, 2.3e-8; ximat 2.5e-6, 2.3e-7; subtree_com 6.4e-7, 2.3e-8; cvel 5.5e-4,
-7.2e-7; qfrc_actuator 3.8e-6, 1.3e-5. The tolerances are those with a margin
-of about 10× (``_TOL``).
+the humanoid falls). The MJX trajectory is brax's own rollout of
+``brax_rollouts`` (3 envs from brax's resets, random actions in [-1, 1] over
+the whole control range), compiled once for this module and ``test_tasks``.
+Measured here over its first 10 env steps (max |native − MJX| over the steps;
+humanoid, then reacher): qpos 3.5e-6, 1.0e-7; qvel 1.1e-4, 7.1e-7; xpos
+5.3e-7, 9.3e-9; xquat 1.2e-6, 9.1e-8; xipos 5.8e-7, 1.8e-8; ximat 2.3e-6,
+1.8e-7; subtree_com 5.6e-7, 1.8e-8; cvel 5.9e-5, 9.5e-7; qfrc_actuator
+1.3e-5, 7.6e-6. The tolerances are those with a margin of about 10×
+(``_TOL``).
 
 The native trajectory is also ``mj_step``'s, env by env, to 1e-10 (not bit
 for bit: ``rollout`` does not return the solver's warmstart, which native
@@ -19,31 +22,23 @@ bit.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+import brax_rollouts
+from brax_rollouts import N_ENVS, XDIST_GROUP
 from sottac_jax.envs import native_physics, tasks
 
-N_ENVS, N_STEPS = 3, 10
+N_STEPS = 10
+pytestmark = pytest.mark.xdist_group(XDIST_GROUP)  # with test_tasks: one worker compiles brax_run
 # Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
 _TOL = {
-    "humanoid": {"qpos": 5e-5, "qvel": 7e-3, "xpos": 5e-6, "xquat": 1.2e-5, "xipos": 6e-6, "ximat": 2.5e-5,
-                 "subtree_com": 6e-6, "cvel": 6e-3, "qfrc_actuator": 4e-5},
-    "reacher": {"qpos": 2e-6, "qvel": 1e-5, "xpos": 1.5e-7, "xquat": 8e-7, "xipos": 2.5e-7, "ximat": 2.5e-6,
-                "subtree_com": 2.5e-7, "cvel": 7e-6, "qfrc_actuator": 1.3e-4},
+    "humanoid": {"qpos": 4e-5, "qvel": 1.2e-3, "xpos": 5e-6, "xquat": 1.2e-5, "xipos": 6e-6, "ximat": 2.5e-5,
+                 "subtree_com": 6e-6, "cvel": 6e-4, "qfrc_actuator": 1.3e-4},
+    "reacher": {"qpos": 1e-6, "qvel": 7e-6, "xpos": 1e-7, "xquat": 1e-6, "xipos": 2e-7, "ximat": 2e-6,
+                "subtree_com": 2e-7, "cvel": 1e-5, "qfrc_actuator": 8e-5},
 }
-
-
-def _start(env_id, model, rng):
-    """Start states [N_ENVS, nq], [N_ENVS, nv] and controls [N_STEPS, N_ENVS, nu] inside the ctrl range."""
-    qpos = model.qpos0 + rng.uniform(-0.01, 0.01, (N_ENVS, model.nq))
-    qvel = rng.uniform(-0.01, 0.01, (N_ENVS, model.nv))
-    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
-    ctrl = rng.uniform(lo, hi, (N_STEPS, N_ENVS, model.nu)) * (0.5 if env_id == "humanoid" else 1.0)
-    return qpos, qvel, ctrl
 
 
 NAMES = ("qpos", "qvel") + native_physics.FIELDS
@@ -62,24 +57,22 @@ def _mujoco_fields(d):
 
 
 def _trajectories(env_id):
-    """One env's native and MJX trajectories from the same starts and controls."""
+    """One env's native and MJX trajectories from the same starts and controls: brax's rollout
+    (``brax_rollouts``, shared with ``test_tasks``), its reset states and controls stepped again natively."""
+    run = brax_rollouts.brax_run(env_id)
     env = native_physics.brax_env(env_id)
     model = native_physics.model_with_sensors(env_id)
     assert native_physics.frame_skip(env_id) == int(env._n_frames)
-    qpos, qvel, ctrl = _start(env_id, model, np.random.default_rng(0))
-    init = jax.jit(jax.vmap(env.pipeline_init))
-    step = jax.jit(jax.vmap(env.pipeline_step))
-    ps = init(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
-    mjx = []
-    for t in range(N_STEPS):
-        ps = step(ps, jnp.asarray(ctrl[t], jnp.float32))
-        mjx.append(_brax_fields(ps))
-    # The float32 start MJX stepped from, so that both begin at the same state.
-    qpos32, qvel32 = np.asarray(qpos, np.float32).astype(np.float64), np.asarray(qvel, np.float32).astype(np.float64)
+    mjx = _brax_fields(run["states"].pipeline_state)  # [N, T + 1, ...], the reset first
+    # The float32 start MJX stepped from, and the controls brax set (the task's map of the actions, in float32).
+    qpos, qvel = mjx["qpos"][:, 0], mjx["qvel"][:, 0]
+    actions = np.asarray(run["actions"][:, :N_STEPS]).swapaxes(0, 1)  # [T, N, nu]
+    ctrl = np.asarray(run["task"].ctrl(np, actions), np.float32).astype(np.float64)
     with native_physics.NativePhysics(model, int(env._n_frames), N_ENVS, nthread=2) as phys:
-        phys.reset(qpos32, qvel32)
+        phys.reset(qpos, qvel)
         native = [phys.step(ctrl[t]) for t in range(N_STEPS)]
-    return dict(env_id=env_id, env=env, model=model, qpos=qpos32, qvel=qvel32, ctrl=ctrl, mjx=mjx, native=native)
+    return dict(env_id=env_id, env=env, model=model, qpos=qpos, qvel=qvel, ctrl=ctrl, native=native,
+                mjx=[{k: v[:, t + 1] for k, v in mjx.items()} for t in range(N_STEPS)])
 
 
 @pytest.fixture(scope="module", params=["reacher", "humanoid"])

@@ -50,6 +50,7 @@ def test_each_lane_of_a_sweep_is_bit_for_bit_the_train_run(tmp_path):
     assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 0
 
 
+@pytest.mark.slow  # eight programs; the default suite's static-switch grid is the method grid's
 def test_a_sweep_over_the_trust_region_and_gae_switches_is_each_points_train_run(tmp_path):
     """``max_kl = 0`` has no trust region and ``gae_lambda = 0`` no GAE: switches the program is built
     with, though the numbers are traced. Each point must run in a program of its own switches."""
@@ -90,6 +91,7 @@ def test_a_brax_sweep_lane_is_bit_for_bit_the_train_run(tmp_path, physics):
     assert entry["final_return_mean"] == final["mean_final_return"]
 
 
+@pytest.mark.slow  # the default suite checks a static grid by the method grid
 def test_a_static_grid_runs_one_program_per_value(tmp_path):
     config = default_config("cartpole", "vanilla", seeds=(1, 2), **TINY)
     summary = run_sweep(config, {"critic_hidden": ((8,), (16, 16))}, tmp_path / "s", progress=False)
@@ -127,6 +129,7 @@ def test_a_method_point_starts_from_that_methods_defaults_and_keeps_the_flags_gi
     assert npg.damping > 0 > acgn2.damping
 
 
+@pytest.mark.slow  # the method points' defaults are checked without compiling, just above
 def test_the_command_sweeps_over_methods_with_their_own_defaults(tmp_path, capsys):
     flags = ["--num-envs", "4", "--rollout-steps", "32", "--iterations-per-chunk", "2", "--total-steps", "256",
              "--eval-episodes", "4", "--final-eval-episodes", "16", "--critic-hidden", "16", "--quiet"]
@@ -208,9 +211,10 @@ def _on_devices(out, devices: int, env: str, seeds, grid: dict, kw: dict) -> dic
 
 
 @pytest.mark.parametrize("devices, seeds, grid", [
-    (2, (42, 100, 7), {"actor_lr": (3.0, 6.0)}),  # six lanes, three per device
-    (3, (42, 100, 7, 9, 11, 13, 15), {}),         # seven lanes padded to nine, three per device
-], ids=["2-devices", "3-devices-padded"])
+    # six lanes, three per device (slow: the padded case below lays lanes over devices too)
+    pytest.param(2, (42, 100, 7), {"actor_lr": (3.0, 6.0)}, marks=pytest.mark.slow, id="2-devices"),
+    pytest.param(3, (42, 100, 7, 9, 11, 13, 15), {}, id="3-devices-padded"),  # seven lanes padded to nine
+])
 def test_lanes_over_devices_are_bit_for_bit_one_device(tmp_path, devices, seeds, grid):
     """The lanes laid over a CPU mesh give exactly the rows and finals of one device."""
     laid = _on_devices(tmp_path / "laid", devices, "cartpole", seeds, grid, TINY)

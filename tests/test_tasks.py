@@ -2,7 +2,7 @@
 
 brax's ``reacher`` and ``humanoid`` (mjx backend, under the ``EpisodeWrapper``
 this project uses) are reset from a few keys and stepped with random actions
-in one compiled program; from the pipeline states it went through, the task
+in one compiled program (``brax_rollouts``); from the pipeline states it went through, the task
 functions, run with ``numpy`` on the states converted to numpy and with
 ``jax.numpy`` under ``jit``, give brax's observation, reward, reward terms,
 done and truncation, and ``reset_noise`` its reset ``qpos``/``qvel``, to
@@ -21,54 +21,17 @@ import pytest
 pytest.importorskip("brax")
 pytest.importorskip("mujoco.mjx")
 
+import brax_rollouts  # noqa: E402
+from brax_rollouts import CASES, N_ENVS, XDIST_GROUP  # noqa: E402
 from sottac_jax.envs import tasks  # noqa: E402
-from sottac_jax.envs.brax_env import BraxEnv  # noqa: E402
 
-# the project's episode lengths; env 0 starts its episode at step 0 (random actions make the humanoid fall
-# within ~25 steps: termination is seen), envs 1 and 2 a few steps before the time limit (truncation is)
-CASES = {"reacher": dict(horizon=6, episode_length=50), "humanoid": dict(horizon=40, episode_length=1000)}
-STEPS_BEFORE_LIMIT = (None, 3, 1)
-N_ENVS = len(STEPS_BEFORE_LIMIT)
 RTOL, ATOL = 2e-5, 2e-5
-
-
-def _rollout(env, horizon: int):
-    """``keys [N, 2], actions [N, T, nu], steps [N] -> (states [N, T + 1, ...])``: reset, counted as
-    ``steps`` into its episode, then ``T`` steps."""
-
-    def one(key, actions, steps):
-        first = env.reset(key)
-        first.info["steps"] = steps.astype(first.info["steps"].dtype)
-
-        def body(state, action):
-            state = env.step(state, action)
-            return state, state
-
-        _, states = jax.lax.scan(body, first, actions)
-        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
-
-    return jax.jit(jax.vmap(one))
+pytestmark = pytest.mark.xdist_group(XDIST_GROUP)  # with test_native_physics: one worker compiles brax_run
 
 
 @pytest.fixture(scope="module", params=list(CASES))
 def brax_run(request):
-    return _brax_run(request.param)
-
-
-def _brax_run(name: str) -> dict:
-    """brax's env ``name`` reset from ``N_ENVS`` keys and stepped with random actions, all its states kept."""
-    case = CASES[name]
-    adapter = BraxEnv.make(name, episode_length=case["episode_length"])
-    keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
-    dim = adapter.action_space.action_dim
-    actions = jax.random.uniform(jax.random.PRNGKey(8), (N_ENVS, case["horizon"], dim), minval=-1.0, maxval=1.0)
-    length = case["episode_length"]
-    steps0 = np.array([0 if s is None else length - s for s in STEPS_BEFORE_LIMIT])
-    states = _rollout(adapter.env, case["horizon"])(keys, actions, jnp.asarray(steps0))
-    _, task = tasks.load_model(name)
-    steps = steps0[:, None] + np.arange(1, case["horizon"] + 1)  # [N, T]: of each step, in its episode
-    return dict(name=name, adapter=adapter, task=task, keys=keys, actions=actions, states=states, steps=steps,
-                **case)
+    return brax_rollouts.brax_run(request.param)
 
 
 def _recompute(xp, task, d, actions, steps, episode_length):

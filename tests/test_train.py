@@ -50,7 +50,8 @@ def _run_chunks(config, seeds, chunks=2):
     return state.learner, metrics, driver.evaluate(state, 4)
 
 
-@pytest.mark.parametrize("method", ["acgn2", "npg"])
+# npg is slow: the methods share the machinery, acgn2 checks it in the default suite
+@pytest.mark.parametrize("method", ["acgn2", pytest.param("npg", marks=pytest.mark.slow)])
 def test_seeds_in_one_vmap_equal_seeds_run_alone(method):
     config = default_config("cartpole", method, **TINY)
     seeds = [42, 100, 2026]

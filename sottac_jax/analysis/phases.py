@@ -8,19 +8,23 @@ lanes), then times, each as its own jitted ``vmap`` over the lanes:
   gymnasium for a host env);
 - ``critic``: the critic's TD(0) epochs on that batch (``learner.critic_update``);
 - ``update``: the whole learner update (critic, then the actor step with its
-  operator and solver); ``actor`` is ``update - critic``.
+  operator and solver), the driver's own (``Driver.update``: the host
+  driver's is the run's compiled program, which donates the learner state,
+  so each call gets a fresh copy, made outside the timing); ``actor`` is
+  ``update - critic``.
 
-Each is run once to compile (not counted), then ``repeats`` times on the
-same inputs; the medians are returned, in seconds per iteration of all lanes.
+Each is run once first (a compile, where the program is new; not counted),
+then ``repeats`` times on the same inputs; the medians are returned, in
+seconds per iteration of all lanes.
 """
 
 from __future__ import annotations
 
-import functools
 import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from sottac_jax.runs.grid import seed_lanes
@@ -29,12 +33,14 @@ from sottac_jax.training.drivers import make_driver
 from sottac_jax.training.lanes import LaneMesh, config_lanes
 
 
-def _median_time(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # compiles
+def _median_time(fn, repeats: int, inputs=tuple) -> float:
+    """The median seconds of ``fn(*inputs())`` over ``repeats`` calls (``inputs`` made outside the timing)."""
+    jax.block_until_ready(fn(*inputs()))  # compiles
     times = []
     for _ in range(repeats):
+        args = jax.block_until_ready(inputs())
         t0 = time.perf_counter()
-        jax.block_until_ready(fn())
+        jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -57,11 +63,14 @@ def phase_seconds(config, repeats: int = 5, devices=None) -> dict[str, float]:
 
         critic_fn = mesh.jit(jax.vmap(lambda h, s, t: learner.critic_update(
             spec, h, s.critic_params, s.critic_opt_state, t, s.key)[2]), (True, True, True))
-        update_fn = mesh.jit(jax.vmap(functools.partial(learner.update, spec)), (True, True, True, True))
+
+        def fresh_state():  # the update may donate its learner state
+            return (state.replace(learner=jax.tree.map(jnp.copy, ls)),)
+
         out = {
             "rollout_s": _median_time(rollout, repeats),
             "critic_s": _median_time(lambda: critic_fn(hp, ls, traj), repeats),
-            "update_s": _median_time(lambda: update_fn(hp, ls, traj, ep)[1].critic_loss, repeats),
+            "update_s": _median_time(lambda s: driver.update(s, traj, ep)[1].critic_loss, repeats, fresh_state),
         }
     finally:
         driver.close()

@@ -38,12 +38,14 @@ def policy_dim(config) -> int:
     return sum(math.prod(x.shape[1:]) for x in jax.tree.leaves(shapes.learner.policy_params))
 
 
-def reproduce(configs: dict[str, dict], out_dir: str | os.PathLike, progress: bool = True) -> list[dict]:
+def reproduce(configs: dict[str, dict], out_dir: str | os.PathLike, progress: bool = True,
+              phase_repeats: int = 5) -> list[dict]:
     out_dir = Path(out_dir)
     check(configs, out_dir)
     results, runs = {}, {}
     for env, by_method in configs.items():
-        results[env] = compare.run_comparison(by_method, out_dir / env, progress=progress)
+        results[env] = compare.run_comparison(by_method, out_dir / env, progress=progress,
+                                              phase_repeats=phase_repeats)
         runs[env] = {m: {**compare.load_method(out_dir / env / m),
                          "phases": json.loads((out_dir / env / m / "phases.json").read_text())} for m in by_method}
     dims = {env: policy_dim(next(iter(by_method.values()))) for env, by_method in configs.items()}
