@@ -95,3 +95,8 @@ def test_reproduce_quick_writes_the_figures_and_a_row_per_claim(tmp_path):
             assert (out / env / name).exists(), f"{env}/{name}"
         for method in ("vanilla", "npg", "acgn1", "acgn2"):
             assert json.loads((out / env / method / "summary.json").read_text())["status"] == "complete"
+            phases = json.loads((out / env / method / "phases.json").read_text())  # through each env's driver
+            assert phases["lanes"] == 2 and phases["repeats"] == 1, (env, method)
+            assert all(phases[k] > 0 for k in ("rollout_s", "critic_s", "update_s", "iteration_s")), (env, method)
+            assert phases["actor_s"] == max(phases["update_s"] - phases["critic_s"], 0.0)
+            assert phases["iteration_s"] == phases["rollout_s"] + phases["update_s"]
