@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--budget-scale", type=float, default=1.0,
                         help="multiplies every default budget (default 1.0); runs are whole chunks")
     parser.add_argument("--quick", action="store_true",
-                        help=f"seeds {' '.join(map(str, QUICK_SEEDS))}, one iteration per run, 16 final episodes, "
+                        help=f"seeds {' '.join(map(str, QUICK_SEEDS))}, one iteration per run, "
+                             f"{QUICK['final_eval_episodes']} final episodes, "
                              "each phase timed once: checks the pipeline")
     parser.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")

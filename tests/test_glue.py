@@ -159,7 +159,6 @@ def _update(lane, state, traj, ep):
 
 def _evaluate(lane, state, episodes):
     from sottac_jax.training import collectors
-
     from sottac_jax.training.episodes import eval_result
 
     returns = collectors.scan_round_returns(lane.spec, lane.hp, lane.env, state.learner, episodes, 1,
