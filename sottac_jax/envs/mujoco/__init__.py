@@ -1,0 +1,26 @@
+"""Gymnasium's MuJoCo tasks (v5) on MuJoCo's C engine: the registry of ported tasks.
+
+``TASKS`` maps Gymnasium's id to the task's class, one module per task
+(``hopper``, ``ant``, ...; ``sottac_jax.envs.mujoco.task`` says what a task
+is); everything else — the ids ``--env`` accepts, the tests parametrised over
+the tasks — is derived from it. ``MujocoEnv`` (``env``) steps them.
+"""
+
+from __future__ import annotations
+
+from sottac_jax.envs.mujoco.ant import Ant
+from sottac_jax.envs.mujoco.half_cheetah import HalfCheetah
+from sottac_jax.envs.mujoco.hopper import Hopper
+from sottac_jax.envs.mujoco.humanoid import Humanoid
+from sottac_jax.envs.mujoco.humanoid_standup import HumanoidStandup
+from sottac_jax.envs.mujoco.inverted_double_pendulum import InvertedDoublePendulum
+from sottac_jax.envs.mujoco.inverted_pendulum import InvertedPendulum
+from sottac_jax.envs.mujoco.pusher import Pusher
+from sottac_jax.envs.mujoco.reacher import Reacher
+from sottac_jax.envs.mujoco.swimmer import Swimmer
+from sottac_jax.envs.mujoco.walker2d import Walker2d
+
+TASKS = {cls.env_id: cls for cls in (Hopper, HalfCheetah, Walker2d, Ant, Swimmer, InvertedPendulum,
+                                     InvertedDoublePendulum, Reacher, Pusher, Humanoid, HumanoidStandup)}
+
+__all__ = ["TASKS"]
