@@ -62,7 +62,13 @@ class TrainConfig:
     env: str = _field("cartpole", "environment name (see sottac_jax.envs)", group="run")
     physics: str = _field(
         "auto", f"physics of a MuJoCo env: {', '.join(envs.PHYSICS)} (native on a CPU-only machine, mjx "
-        f"with an accelerator); native ports: {', '.join(envs.NATIVE_ENVS)}", group="run",
+        f"with an accelerator); native ports: {', '.join(envs.NATIVE_ENVS)} and Gymnasium's MuJoCo ids "
+        f"({', '.join(envs.MUJOCO_TASKS)}: native only)", group="run",
+    )
+    env_options: str = _field(
+        "", "Gymnasium's keyword arguments of a MuJoCo task or gymnasium:<id>, as name=value pairs joined by "
+        "commas (e.g. ctrl_cost_weight=0.01,healthy_z_range=(0.8,2.0); max_episode_steps=N sets the time limit)",
+        group="run",
     )
     method: str = _field("acgn2", f"actor-step rule: {', '.join(METHODS)}", group="static")
     seeds: tuple[int, ...] = _field(PAPER_SEEDS, "run seeds, vmapped together", group="run")
@@ -243,6 +249,7 @@ class TrainConfig:
         """Raise ``ValueError`` saying what is wrong and what is allowed."""
         spec = envs.get_spec(self.env)
         envs.check_physics(self.env, self.physics)
+        envs.check_options(self.env, self.env_options)
         self.actor.validate()
         # Where the registry knows the actions are continuous; other envs are checked with their
         # action space when the learner is built (LearnerSpec.from_config).

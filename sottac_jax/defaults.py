@@ -114,6 +114,23 @@ ENV_DEFAULTS: dict[str, dict] = {
     ),
 }
 
+# Gymnasium's MuJoCo tasks on native physics: the published on-policy settings (CleanRL's
+# ppo_continuous_action.py, Tianshou's mujoco_*.py), not yet tuned here: running observation
+# normalisation, no γ^t, λ-return critic targets fitted as CleanRL fits its value (10 epochs of 32
+# minibatches of 64 at 3e-4), a state-independent log-std; 16 envs × 128 steps (CleanRL's 2048 a batch);
+# 1,015,808 = 62 chunks of 8 × 2,048 steps, the first whole chunk count at or above 1 M.
+GYM_MUJOCO_DEFAULTS = dict(
+    total_steps=1_015_808,
+    normalize_obs=True,
+    occupancy_weight=False,
+    critic_target="lambda_return",
+    critic_lr=3e-4,
+    critic_minibatches=32,
+    state_std=False,
+    eval_every=4,
+)
+ENV_DEFAULTS.update({env_id: GYM_MUJOCO_DEFAULTS for env_id in envs.MUJOCO_TASKS})
+
 # What defines the published algorithms, on every env (under the (env, method)
 # overrides): TRPO as Tianshou's mujoco_trpo.py and Schulman et al. (KL bound
 # 0.01, CG damping 0.1, GAE 0.95, advantages standardised over the batch,

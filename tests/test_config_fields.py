@@ -47,7 +47,7 @@ def test_every_field_is_in_exactly_one_group():
 
 def test_the_groups_as_the_code_uses_them():
     """The run group is what the driver and host loop read; the rest of the program is the learner's."""
-    assert set(TrainConfig.fields_in("run")) == {"env", "physics", "seeds", "total_steps", "iterations_per_chunk",
+    assert set(TrainConfig.fields_in("run")) == {"env", "env_options", "physics", "seeds", "total_steps", "iterations_per_chunk",
                                                  "eval_every", "eval_episodes", "final_eval_episodes"}
     assert {"method", "solver", "critic_hidden", "num_envs", "line_search"} <= set(TrainConfig.fields_in("static"))
     assert TrainConfig.switches() == ("gae", "trust_region")

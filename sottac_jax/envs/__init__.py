@@ -7,7 +7,12 @@ shift of its Q weights (shifting ``Q̂`` rather than the rewards: a constant
 added to every reward pays the agent for staying alive, and changes the task
 wherever episodes can end early);
 ``gymnax:<id>``, ``brax:<name>`` and ``gymnasium:<id>`` reach any
-environment of those libraries through the same adapters.
+environment of those libraries through the same adapters. Gymnasium's
+MuJoCo ids (``Hopper-v5``, ... : ``sottac_jax.envs.mujoco.TASKS``) are this
+project's native ports, stepped in MuJoCo's C batch on the host;
+``gymnasium:Hopper-v5`` stays Gymnasium's own env object. ``options``
+(``env_options`` of a run: ``name=value`` pairs) are Gymnasium's keyword
+arguments of either.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import jax
 
 from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
 from sottac_jax.envs.gymnax_env import GymnaxEnv
+from sottac_jax.envs.mujoco import TASKS as MUJOCO_TASKS
 
 # Optional dependency of each adapter module: (module, pip package).
 _ADAPTERS = {
@@ -26,6 +32,7 @@ _ADAPTERS = {
     "brax": ("sottac_jax.envs.brax_env", "BraxEnv", "brax mujoco-mjx"),
     "gymnasium": ("sottac_jax.envs.gymnasium_env", "GymnasiumEnv", "gymnasium[box2d]"),
     "native": ("sottac_jax.envs.native_env", "NativeEnv", "brax mujoco-mjx"),
+    "mujoco": ("sottac_jax.envs.mujoco.env", "MujocoEnv", "mujoco gymnasium[mujoco]"),
 }
 # Which physics steps a MuJoCo env: auto (native on a CPU-only machine, mjx where JAX has an accelerator),
 # native (MuJoCo's C engine on the host, where the task is ported: NATIVE_ENVS) or mjx (brax's MJX in the scan).
@@ -94,14 +101,29 @@ PREFIXES: dict[str, str] = {
 
 def valid_names() -> str:
     """A one-line list of what ``get_spec`` accepts, for error messages."""
-    named = ", ".join(ENVS)
+    named = ", ".join(list(ENVS) + list(MUJOCO_TASKS))
     prefixed = "; ".join(f"{p}:<id> ({what})" for p, what in PREFIXES.items())
     return f"{named}; or {prefixed}"
+
+
+def _mujoco_spec(name: str) -> EnvSpec:
+    return EnvSpec(
+        name=name,
+        make=lambda: _adapter("mujoco").make(name),
+        policy="gaussian_mlp",
+        return_threshold=None,
+        host=True,
+        description=f"Gymnasium's {name} on MuJoCo's C engine (this project's port, Gymnasium's to float64 round-off)",
+        native=lambda: _adapter("mujoco").make(name),
+        physics="native",
+    )
 
 
 def _base_spec(name: str) -> EnvSpec:
     if name in ENVS:
         return ENVS[name]
+    if name in MUJOCO_TASKS:
+        return _mujoco_spec(name)
     prefix, sep, env_id = name.partition(":")
     if sep and env_id and prefix in PREFIXES:
         brax = prefix == "brax"
@@ -133,6 +155,9 @@ def check_physics(name: str, physics: str) -> None:
     if spec.physics is None and physics != "auto":
         raise ValueError(f"physics {physics} applies to the MuJoCo environments (reacher, humanoid, brax:<name>); "
                          f"{name} has its own simulator: leave physics at auto")
+    if name in MUJOCO_TASKS and physics == "mjx":
+        raise ValueError(f"{name} runs on native physics only here (MuJoCo's C batch): leave physics at auto or "
+                         "native; brax:<name> envs run on MJX")
     if physics == "native" and spec.native is None:
         raise ValueError(f"native physics has no port of {name}; ported: {', '.join(native_names())} "
                          "(physics mjx steps any brax env)")
@@ -151,11 +176,63 @@ def resolve_physics(name: str, physics: str = "auto") -> str | None:
     return physics
 
 
-def get_spec(name: str, physics: str | None = None) -> EnvSpec:
+def parse_options(text: str) -> dict:
+    """``"name=value,name=value"`` as a dict: each value a Python literal (a number, ``True``, a tuple
+    ``(0.8, 2.0)``) or else the bare string (a file path); ``ValueError`` saying the form otherwise."""
+    import ast
+
+    out, depth, start = {}, 0, 0
+    parts = []
+    for i, ch in enumerate(text):
+        depth += ch in "([" and 1 or ch in ")]" and -1 or 0
+        if ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    for part in (p.strip() for p in parts):
+        if not part:
+            continue
+        name, sep, value = part.partition("=")
+        if not sep or not name.strip().isidentifier():
+            raise ValueError(f"env_options: {part!r} is not name=value (give e.g. "
+                             "ctrl_cost_weight=0.01,healthy_z_range=(0.8,2.0))")
+        try:
+            out[name.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[name.strip()] = value.strip()
+    return out
+
+
+def check_options(name: str, options: str) -> dict:
+    """``env_options`` of env ``name`` parsed and checked (building nothing but the task's model):
+    Gymnasium's keyword arguments of a native MuJoCo task or a ``gymnasium:<id>``; none elsewhere."""
+    parsed = parse_options(options)
+    if not parsed:
+        return parsed
+    if name in MUJOCO_TASKS:
+        from sottac_jax.envs.mujoco.task import check_options as check_task_options
+
+        check_task_options(MUJOCO_TASKS[name], {k: v for k, v in parsed.items() if k != "max_episode_steps"})
+        steps = parsed.get("max_episode_steps")
+        if steps is not None and not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+            raise ValueError(f"env_options: max_episode_steps must be a positive integer, got {steps!r}")
+    elif not name.startswith("gymnasium:"):
+        raise ValueError(f"env_options are Gymnasium's keyword arguments of a MuJoCo task ({', '.join(MUJOCO_TASKS)}) "
+                         f"or of a gymnasium:<id>; {name} takes none")
+    return parsed
+
+
+def get_spec(name: str, physics: str | None = None, options: str = "") -> EnvSpec:
     """The spec of a named or prefixed environment; ``ValueError`` otherwise. With ``physics``
     (``resolve_physics``) a MuJoCo env's spec is that physics' (native steps on the host); without,
     the registered one (MJX), which is what validation and the env's shapes need."""
     spec = _base_spec(name)
+    kwargs = check_options(name, options)
+    if kwargs:
+        env_id = name.partition(":")[2] if name.startswith("gymnasium:") else name
+        family = "gymnasium" if name.startswith("gymnasium:") else "mujoco"
+        make = lambda: _adapter(family).make(env_id, name=name, **kwargs)  # noqa: E731
+        spec = dataclasses.replace(spec, make=make, native=make if spec.native else None)
     if physics is not None and resolve_physics(name, physics) == "native":
         return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native")
     return spec
@@ -179,6 +256,8 @@ def check_env(name: str) -> EnvSpec:
     """``get_spec(name)``, and for ``prefix:<id>`` also that the library registers the id
     (importing it, building nothing); ``ValueError`` naming close matches otherwise."""
     spec = get_spec(name)
+    if name in MUJOCO_TASKS:
+        return spec
     prefix, sep, env_id = name.partition(":")
     if sep and name not in ENVS:
         known = _registered(prefix)
@@ -188,10 +267,10 @@ def check_env(name: str) -> EnvSpec:
     return spec
 
 
-def make_env(name: str, physics: str | None = None):
-    """Build the environment ``name`` (on ``physics``: see ``get_spec``)."""
-    return get_spec(name, physics).make()
+def make_env(name: str, physics: str | None = None, options: str = ""):
+    """Build the environment ``name`` (on ``physics``, with ``options``: see ``get_spec``)."""
+    return get_spec(name, physics, options).make()
 
 
-__all__ = ["ENVS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env",
-           "check_physics", "get_spec", "make_env", "native_names", "resolve_physics", "valid_names"]
+__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options",
+           "check_physics", "get_spec", "make_env", "native_names", "parse_options", "resolve_physics", "valid_names"]

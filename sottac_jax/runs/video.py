@@ -161,7 +161,7 @@ def _brax_frames(brax_sys, states, name: str) -> list[np.ndarray]:
 def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.ndarray]:
     """The frames of one greedy episode of lane ``lane`` of a loaded checkpoint."""
     config = saved.config
-    env = envs.get_spec(config.env, config.physics).make()
+    env = envs.get_spec(config.env, config.physics, config.env_options).make()
     spec = LearnerSpec.from_config(config, env)
     act = _greedy(spec, saved, lane)
     steps = max_steps or env.max_episode_steps

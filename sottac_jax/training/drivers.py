@@ -401,7 +401,7 @@ class HostDriver:
 
 def make_driver(config: TrainConfig, mesh: LaneMesh | None = None, num_workers: int | None = None) -> Driver:
     """The driver for ``config.env``'s family."""
-    spec = envs.get_spec(config.env, config.physics)
+    spec = envs.get_spec(config.env, config.physics, config.env_options)
     env = spec.make()
     if spec.host:
         return HostDriver(config, env, mesh, num_workers=num_workers)
