@@ -99,9 +99,11 @@ def test_stopped_by_sigint_sigterm_and_kill_then_resumed_is_the_uninterrupted_ru
 
 
 @pytest.mark.slow
-def test_a_native_physics_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path):
-    """Reacher on native MuJoCo physics, its envs saved in every checkpoint: SIGINT, SIGTERM and SIGKILL."""
-    args = ["--quiet", "--env", "reacher", "--physics", "native", "--method", "npg", "--seeds", "1", "2", "--num-envs", "4",
+@pytest.mark.parametrize("env", ["reacher", "Hopper-v5"])
+def test_a_native_physics_run_stopped_and_resumed_is_the_uninterrupted_run(env, tmp_path):
+    """Reacher (brax's) and Gymnasium's Hopper-v5 on native MuJoCo physics, their envs saved in every
+    checkpoint: SIGINT, SIGTERM and SIGKILL."""
+    args = ["--quiet", "--env", env, "--physics", "native", "--method", "npg", "--seeds", "1", "2", "--num-envs", "4",
             "--rollout-steps", "32", "--iterations-per-chunk", "2", "--eval-episodes", "2", "--eval-every", "2",
             "--final-eval-episodes", "16", "--total-steps", str(200 * 256)]
     ref = tmp_path / "ref"
@@ -109,6 +111,8 @@ def test_a_native_physics_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_p
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _stop_and_resume(args, tmp_path / "run", ref, chunks=200)
+    if env != "reacher":
+        return
     from sottac_jax.runs.evaluation import load_saved
     from sottac_jax.runs.video import record
 
@@ -398,16 +402,18 @@ def test_a_run_with_normalized_observations_resumes_bit_for_bit(normalized_refer
     _assert_same_run(run, normalized_reference)
 
 
-def test_a_native_physics_run_resumes_and_extends_bit_for_bit(tmp_path):
-    """Reacher on native MuJoCo physics: a checkpoint holds every lane's envs exactly (mid-episode: 32-step
-    rollouts of 50-step episodes), so a run interrupted and resumed is the uninterrupted run, and one
+@pytest.mark.parametrize("env", ["reacher", "Hopper-v5"])
+def test_a_native_physics_run_resumes_and_extends_bit_for_bit(env, tmp_path):
+    """Reacher (brax's) and Hopper-v5 (Gymnasium's, its integration state and warm start) on native
+    MuJoCo physics: a checkpoint holds every lane's envs exactly (mid-episode: 32-step rollouts of 50-step
+    episodes; Hopper's end at random), so a run interrupted and resumed is the uninterrupted run, and one
     extended by ``resume(total_steps=...)`` is the longer run, byte for byte."""
     from sottac_jax.defaults import default_config
     from sottac_jax.runs.interrupts import RunInterrupted
     from sottac_jax.runs.run import RunOptions, resume, run_experiment
 
     fields = dict(NORMALIZED, total_steps=8 * 256, physics="native")
-    config, options = default_config("reacher", "npg", **fields), RunOptions(checkpoint_every=0)
+    config, options = default_config(env, "npg", **fields), RunOptions(checkpoint_every=0)
     ref, run, short = tmp_path / "ref", tmp_path / "run", tmp_path / "short"
     run_experiment(config, ref, progress=False)
     assert json.loads((ref / "config.json").read_text())["physics"] == "native"

@@ -267,10 +267,22 @@ def check_env(name: str) -> EnvSpec:
     return spec
 
 
+ENV_METRIC_PREFIX = "env_"  # metrics.csv's columns of an env's own numbers: env_reward_forward, env_diverged
+
+
+def env_metric_names(name: str) -> tuple[str, ...]:
+    """The numbers env ``name`` reports per step besides its reward (``metrics.csv`` has a column
+    ``env_<name>`` of each, its mean over an iteration's steps; ``diverged`` is a count): Gymnasium's
+    ``info`` numbers and the simulations MuJoCo reset, for the native MuJoCo tasks; none elsewhere."""
+    if name in MUJOCO_TASKS:
+        return ("diverged",) + MUJOCO_TASKS[name].metric_names
+    return ()
+
+
 def make_env(name: str, physics: str | None = None, options: str = ""):
     """Build the environment ``name`` (on ``physics``, with ``options``: see ``get_spec``)."""
     return get_spec(name, physics, options).make()
 
 
-__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options",
+__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names",
            "check_physics", "get_spec", "make_env", "native_names", "parse_options", "resolve_physics", "valid_names"]

@@ -29,7 +29,7 @@ import subprocess
 import sys
 import traceback
 import weakref
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -110,6 +110,42 @@ def default_num_workers(num_envs: int) -> int:
         return int(os.environ[WORKERS_ENV_VAR])
     workers = min(usable_cores(), num_envs // MIN_ENVS_PER_WORKER)
     return workers if workers >= 2 else 0
+
+
+class HostEnvs(Protocol):
+    """What the host collector drives (``HostVectorEnv``, ``NativeVectorEnv``, ``MujocoVectorEnv``):
+    ``num_envs`` training envs that reset in the step that ends an episode, and fresh evaluation envs."""
+
+    num_envs: int
+
+    def reset(self, seeds) -> np.ndarray: ...
+
+    def step(self, actions) -> "StepResult": ...
+
+    def eval_reset(self, seeds) -> np.ndarray: ...
+
+    def eval_step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class SavesState(Protocol):
+    """A host vector env whose training envs' whole state is saved exactly (``[num_envs, W]`` uint32)."""
+
+    def get_state(self) -> np.ndarray: ...
+
+    def set_state(self, state) -> None: ...
+
+
+@runtime_checkable
+class ReportsSteps(Protocol):
+    """A host vector env that reports numbers of its last step besides the reward: ``step_info()`` is
+    ``{name: [num_envs]}`` for each of ``info_names`` (``sottac_jax.envs.env_metric_names``)."""
+
+    info_names: tuple[str, ...]
+
+    def step_info(self) -> dict[str, np.ndarray]: ...
 
 
 class StepResult(NamedTuple):

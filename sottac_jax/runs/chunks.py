@@ -82,16 +82,18 @@ class ChunkResult:
 
 
 def chunk_result(program: Program, chunk: int, metrics: IterationMetrics, deaths: Deaths,
-                 ev: EvalMetrics | None) -> ChunkResult:
+                 ev: EvalMetrics | None, env: dict | None = None) -> ChunkResult:
     """The rows and failures of ``chunk`` from its ``metrics`` (``[lanes, k]`` leaves, real lanes
-    only) and the evaluation ``ev`` after it (``None``: none was due, or the program stopped)."""
+    only), the evaluation ``ev`` after it (``None``: none was due, or the program stopped) and the
+    env's own numbers ``env`` (``{name: [lanes, k]}``)."""
     k, rows, failures = program.iterations, [], []
     for lane, j in deaths.first.items():
         p, s = program.lane_ids[lane]
         failures.append(Failure(p, s, f"parameters became non-finite: seed {s}, iteration {chunk * k + j}"))
-        rows += lane_rows(s, chunk, k, lane, metrics, None, upto=j + 1, extra=program.extras[lane])
+        rows += lane_rows(s, chunk, k, lane, metrics, None, upto=j + 1, extra=program.extras[lane], env=env)
     for lane in np.flatnonzero(deaths.alive):
-        rows += lane_rows(program.lane_ids[lane][1], chunk, k, lane, metrics, ev, extra=program.extras[lane])
+        rows += lane_rows(program.lane_ids[lane][1], chunk, k, lane, metrics, ev, extra=program.extras[lane],
+                          env=env)
     return ChunkResult(chunk, tuple(rows), tuple(failures), tuple(bool(a) for a in deaths.alive),
                        deaths.stop(program))
 

@@ -281,7 +281,8 @@ class _Loop:
         write_config(out_dir, plan.config, plan.grid)
         self.checkpoints = Checkpoints(out_dir, plan.options.keep_checkpoints, plan.options.checkpoint_every,
                                        self.start_step)
-        self.sinks.append(MetricsCsv(out_dir / "metrics.csv", metric_columns(plan.grid), self.log.rows))
+        self.sinks.append(MetricsCsv(out_dir / "metrics.csv", metric_columns(plan.grid, plan.config.env),
+                                     self.log.rows))
         if plan.options.tensorboard:
             self.sinks.append(TensorBoard(out_dir, plan.grid, plan.points, plan.seeds))
         self.write_status("running")
@@ -429,6 +430,7 @@ class _Loop:
             t0 = time.perf_counter()
             state, metrics = driver.chunk(state)
             metrics = jax.tree.map(lambda x: x[:program.lanes], processes.to_host(metrics))
+            env_metrics = {name: x[:program.lanes] for name, x in driver.env_metrics().items()}
             t1 = time.perf_counter()
             deaths = nonfinite(metrics, log.groups[g].alive)
             stopped = deaths.stop(program)
@@ -437,7 +439,7 @@ class _Loop:
                 ev = jax.tree.map(lambda x: x[:program.lanes], processes.to_host(driver.evaluate(state, config.eval_episodes)))
                 last_ev = ev
             t2 = time.perf_counter()
-            result = chunk_result(program, chunk, metrics, deaths, ev)
+            result = chunk_result(program, chunk, metrics, deaths, ev, env_metrics)
             self.record(g, program, result, metrics, last_ev, (t0, t1, t2))
             if stopped:
                 break

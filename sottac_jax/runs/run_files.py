@@ -28,16 +28,26 @@ TIMING_COLUMNS = ("chunk", "env_steps", "chunk_s", "eval_s", "wall_s")
 HP_PREFIX = "hp_"
 
 
-def metric_columns(grid) -> list[str]:
-    """``metrics.csv``'s header for a run over ``grid`` (empty for a single run)."""
-    return list(METRIC_COLUMNS) + [HP_PREFIX + n for n in grid]
+def env_columns(env: str) -> list[str]:
+    """``metrics.csv``'s columns of env ``env``'s own numbers (``env_diverged``, ``env_reward_forward``, ...)."""
+    from sottac_jax import envs
+
+    return [envs.ENV_METRIC_PREFIX + n for n in envs.env_metric_names(env)]
+
+
+def metric_columns(grid, env: str = "") -> list[str]:
+    """``metrics.csv``'s header for a run over ``grid`` (empty for a single run) of env ``env``."""
+    return list(METRIC_COLUMNS) + [HP_PREFIX + n for n in grid] + (env_columns(env) if env else [])
 
 
 def lane_rows(seed: int, chunk: int, k: int, lane: int, metrics: IterationMetrics, ev: EvalMetrics | None,
-              upto: int | None = None, extra: dict | None = None) -> list[dict]:
+              upto: int | None = None, extra: dict | None = None, env: dict | None = None) -> list[dict]:
     """A lane's rows of one chunk of ``k`` iterations (its first ``upto`` when given); the
     evaluation ``ev`` after the chunk goes on the chunk's last row. ``metrics`` leaves are
-    ``[lanes, k]``, ``ev``'s ``[lanes]``."""
+    ``[lanes, k]``, ``ev``'s ``[lanes]``; ``env`` the env's own numbers ``{name: [lanes, k]}``,
+    written as ``env_<name>``."""
+    from sottac_jax.envs import ENV_METRIC_PREFIX
+
     out = []
     for j in range(k if upto is None else upto):
         row = {"seed": seed, "iteration": chunk * k + j, **(extra or {})}
@@ -46,6 +56,8 @@ def lane_rows(seed: int, chunk: int, k: int, lane: int, metrics: IterationMetric
             row[name] = bool(x) if x.dtype == bool else (int(x) if np.issubdtype(x.dtype, np.integer) else float(x))
         for field, column in EVAL_COLUMNS.items():
             row[column] = float(np.asarray(getattr(ev, field))[lane]) if (ev is not None and j == k - 1) else None
+        for name, values in (env or {}).items():
+            row[ENV_METRIC_PREFIX + name] = float(np.asarray(values)[lane, j])
         out.append(row)
     return out
 
@@ -89,7 +101,7 @@ def plot_learning_curve(path: Path, title: str, rows: list[dict], seeds, thresho
 
 def write_run(out_dir: Path, config: TrainConfig, rows: list[dict], timing: list[dict], summary: dict, threshold):
     """A finished run's files; ``summary.json`` last, so its status covers the rest."""
-    write_metrics(out_dir / "metrics.csv", rows)
+    write_metrics(out_dir / "metrics.csv", rows, env_columns(config.env))
     write_timing(out_dir / "timing.csv", timing)
     title = f"{config.env} / {config.method}: mean ± std over {len(config.seeds)} seeds"
     plot_learning_curve(out_dir / "learning_curve.png", title, rows, list(config.seeds), threshold)

@@ -18,7 +18,7 @@ import numpy as np
 from sottac_jax.config import TrainConfig
 from sottac_jax.runs import run_folder
 from sottac_jax.runs.grid import point_config
-from sottac_jax.runs.run_files import HP_PREFIX, write_metrics, write_timing
+from sottac_jax.runs.run_files import HP_PREFIX, env_columns, write_metrics, write_timing
 from sottac_jax.runs.summaries import final_stats, mean_curve_steps_to_threshold, summarize_seeds
 
 # What a grid may not sweep: a sweep is on one environment over one set of seeds (a grid over
@@ -124,7 +124,8 @@ SWEEP_COLUMNS = ("final_return_mean", "final_return_std", "final_return_median",
 def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, summary, threshold):
     """A finished sweep's files; ``summary.json`` last, so its status covers the rest."""
     names = list(grid)
-    write_metrics(out_dir / "metrics.csv", log.rows, extra_columns=[HP_PREFIX + n for n in names])
+    write_metrics(out_dir / "metrics.csv", log.rows,
+                  extra_columns=[HP_PREFIX + n for n in names] + env_columns(config.env))
     write_timing(out_dir / "timing.csv", log.timing)
     by_point = sorted(summary["points"], key=lambda e: e["point"])
     columns = names + list(SWEEP_COLUMNS) + [f"steps_to_threshold_{s}" for s in seeds]

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, env_seeds
+from sottac_jax.envs.host_vector import EVAL_STREAM, TRAIN_STREAM, ReportsSteps, env_seeds
 from sottac_jax.training import learner
 from sottac_jax.training.episodes import (
     EpisodeCarry,
@@ -255,6 +255,7 @@ class HostCollector:
         self._unique = self._position = None
         self._obs = None  # [U, N, obs_dim]
         self._episodes: EpisodeCarry | None = None  # [U, N]
+        self._env_rows: list[dict[str, np.ndarray]] = []  # per rollout since the last take_env_metrics: {name: [L]}
 
         def act(hp, view, obs, step_key):
             k_act, _ = jax.random.split(step_key)
@@ -364,6 +365,8 @@ class HostCollector:
         traj = Transition(*(np.empty(s.shape, s.dtype) for s in self.batch_shapes(u)[0]))
         ep = EpisodeStats(np.zeros((u,), np.float64), np.zeros((u,), np.float64), np.zeros((u,), np.int32))
         obs, episodes = self._obs, self._episodes
+        reports = isinstance(self._vec, ReportsSteps)
+        sums = {name: np.zeros((u,)) for name in self._vec.info_names} if reports else {}
         for t in range(horizon):
             traj.obs[:, t] = obs
             traj.time_index[:, t] = episodes.episode_length
@@ -380,7 +383,12 @@ class HostCollector:
             traj.next_obs[:, t] = out.final_obs.reshape(u, n, obs_dim)
             episodes, ep = count_step(episodes, ep, reward, terminated, truncated, np)
             obs = out.obs.reshape(u, n, obs_dim)
+            for name, value in (self._vec.step_info().items() if reports else ()):
+                sums[name] += value.reshape(u, n).sum(axis=1)
         self._obs, self._episodes = obs, episodes
+        if reports:  # diverged: a count per iteration; the rest: means over the iteration's steps
+            self._env_rows.append({name: (total if name == "diverged" else total / (horizon * n))[position]
+                                   for name, total in sums.items()})
         ep = EpisodeStats(ep.return_sum.astype(np.float32), ep.length_sum.astype(np.float32), ep.count)
         if copies:
             traj, ep = (jax.tree.map(lambda x: x[position], tree) for tree in (traj, ep))
@@ -430,12 +438,20 @@ class HostCollector:
         self.timing.eval_s += time.perf_counter() - t0
         return total[position]
 
-    # -- the envs' state (envs that save it: NativeEnv) ----------------------------------
+    def take_env_metrics(self) -> dict[str, np.ndarray]:
+        """``{name: [L, K]}`` of the ``K`` rollouts since the last call: the env's own numbers
+        (``sottac_jax.envs.env_metric_names``; empty for an env that reports none)."""
+        rows, self._env_rows = self._env_rows, []
+        if not rows:
+            return {}
+        return {name: np.stack([r[name] for r in rows], axis=1) for name in rows[0]}
+
+    # -- the envs' state (envs that save it: NativeEnv, MujocoEnv) ------------------------
 
     @property
     def saves_state(self) -> bool:
         """Whether the envs' state can be saved (``env_state``): a MuJoCo state can, a Box2D world cannot."""
-        return bool(getattr(self.env, "saves_state", False))
+        return self.env.saves_state
 
     def _carry_width(self) -> int:
         return self.env.obs_dim + 3  # obs (float32), episode return (float64), episode length (int32)

@@ -84,6 +84,10 @@ class Driver(Protocol):
     def chunk(self, state: RunState) -> tuple[RunState, IterationMetrics]:
         """``iterations_per_chunk`` iterations of ``rollout`` then ``update``; metrics ``[L, K]``."""
 
+    def env_metrics(self) -> dict[str, np.ndarray]:
+        """``{name: [L, K]}``: the env's own numbers over the last chunk's iterations
+        (``sottac_jax.envs.env_metric_names``; empty for an env that reports none)."""
+
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         """Every lane's mean return over ``num_episodes`` fresh episodes, sampled and greedy."""
 
@@ -223,6 +227,10 @@ class JaxDriver:
         """``iterations_per_chunk`` iterations in one ``lax.scan``; ``state`` is donated."""
         return self._programs().chunk(state)
 
+    def env_metrics(self) -> dict[str, np.ndarray]:
+        """None: the envs stepped in the scan report nothing but their rewards."""
+        return {}
+
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         """Every lane's mean return over ``num_episodes`` fresh episodes, sampled and greedy (numpy)."""
         return eval_result(self.episode_returns(state, num_episodes), num_episodes, np)
@@ -288,6 +296,7 @@ class HostDriver:
                                  donate_argnums=1),
         )
         self._compiled: HostPrograms | None = None
+        self._env_metrics: dict[str, np.ndarray] = {}
 
     def _programs(self) -> HostPrograms:
         return self._jitted if self._compiled is None else self._compiled
@@ -375,7 +384,13 @@ class HostDriver:
             state, metrics = self.update(state, traj, ep)
             rows.append(metrics)
         stacked = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *processes.to_host(rows))
+        self._env_metrics = processes.gather_lanes(self.collector.take_env_metrics())
         return state.replace(env=self._env_state()), IterationMetrics(*stacked)
+
+    def env_metrics(self) -> dict[str, np.ndarray]:
+        """``{name: [L, K]}`` of the last chunk: the env's own numbers (Gymnasium's ``info`` means and
+        MuJoCo's resets of diverged simulations, for the native MuJoCo tasks)."""
+        return self._env_metrics
 
     def evaluate(self, state: RunState, num_episodes: int) -> EvalMetrics:
         ls = state.learner

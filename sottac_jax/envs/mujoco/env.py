@@ -268,7 +268,13 @@ class MujocoVectorEnv:
         self._eval_alive = np.zeros((0,), bool)
         self._low = np.asarray(env.action_space.low, np.float32)
         self._high = np.asarray(env.action_space.high, np.float32)
-        self.info: dict[str, np.ndarray] = {}
+        self.info_names = ("diverged",) + self._train.task.metric_names
+        self._info: dict[str, np.ndarray] = {}
+
+    def step_info(self) -> dict[str, np.ndarray]:
+        """``{name: [num_envs]}`` of the last training step: whether MuJoCo reset the simulation
+        (``diverged``), then Gymnasium's ``info`` numbers (``task.metric_names``)."""
+        return self._info
 
     @property
     def diverged(self) -> int:
@@ -282,8 +288,9 @@ class MujocoVectorEnv:
         return self._train.reset(seeds).astype(np.float32)
 
     def step(self, actions) -> StepResult:
-        obs, reward, terminated, truncated, final_obs, info, _ = self._train.step(self._clip(actions))
-        self.info = info
+        obs, reward, terminated, truncated, final_obs, info, diverged = self._train.step(self._clip(actions))
+        self._info = {"diverged": diverged.astype(np.float64),
+                      **{name: np.asarray(info[name], np.float64) for name in self._train.task.metric_names}}
         return StepResult(obs=obs.astype(np.float32), reward=reward.astype(np.float32), terminated=terminated,
                           truncated=truncated & ~terminated, final_obs=final_obs.astype(np.float32))
 
