@@ -171,6 +171,8 @@ def resolve_physics(name: str, physics: str = "auto") -> str | None:
     spec = _base_spec(name)
     if spec.physics is None:
         return None
+    if physics == "auto" and name in MUJOCO_TASKS:
+        return "native"
     if physics == "auto":
         return "native" if spec.native is not None and jax.default_backend() == "cpu" else "mjx"
     return physics
@@ -267,6 +269,22 @@ def check_env(name: str) -> EnvSpec:
     return spec
 
 
+def model_record(name: str, options: str = "") -> dict | None:
+    """The model file a native MuJoCo task loads, its ``sha256`` and the MuJoCo and Gymnasium versions
+    (for a run's summary); ``None`` for other envs."""
+    if name not in MUJOCO_TASKS:
+        return None
+    import importlib.metadata
+
+    from sottac_jax.envs.mujoco.task import file_hash, model_path
+
+    parsed = {k: v for k, v in parse_options(options).items() if k != "max_episode_steps"}
+    xml = parsed.get("xml_file", MUJOCO_TASKS[name].xml_file)
+    path = model_path(xml)
+    return {"file": str(path), "hash": file_hash(path), "mujoco": importlib.metadata.version("mujoco"),
+            "gymnasium": importlib.metadata.version("gymnasium")}
+
+
 ENV_METRIC_PREFIX = "env_"  # metrics.csv's columns of an env's own numbers: env_reward_forward, env_diverged
 
 
@@ -284,5 +302,5 @@ def make_env(name: str, physics: str | None = None, options: str = ""):
     return get_spec(name, physics, options).make()
 
 
-__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names",
+__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names", "model_record",
            "check_physics", "get_spec", "make_env", "native_names", "parse_options", "resolve_physics", "valid_names"]

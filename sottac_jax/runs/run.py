@@ -479,6 +479,7 @@ class _Loop:
             "jax_version": jax.__version__,
             "device": str(plan.mesh.devices[0]),
             "physics": envs.resolve_physics(config.env, config.physics),
+            "env_model": envs.model_record(config.env, config.env_options),
             "started": self.origin.started,
             "resumes": log.resumes,
             "last_checkpoint": self.checkpoints.last_step,
