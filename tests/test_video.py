@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+from sottac_jax.envs.gymnasium_env import quiet_sdl
 from sottac_jax.runs import video
 
 
@@ -48,7 +49,7 @@ def test_rendering_under_quiet_sdl_writes_nothing_to_stderr_and_restores_the_env
 
     monkeypatch.delenv("SDL_AUDIODRIVER", raising=False)
     monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
-    with video._quiet_sdl():
+    with quiet_sdl():
         assert os.environ["SDL_AUDIODRIVER"] == os.environ["SDL_VIDEODRIVER"] == "dummy"
         env = gymnasium.make("CartPole-v1", render_mode="rgb_array")
         env.reset(seed=0)
@@ -59,7 +60,7 @@ def test_rendering_under_quiet_sdl_writes_nothing_to_stderr_and_restores_the_env
     err = capfd.readouterr().err  # the file descriptor: SDL and ALSA write from C
     assert "ALSA" not in err and "XDG_RUNTIME_DIR" not in err
     monkeypatch.setenv("SDL_AUDIODRIVER", "pulseaudio")  # a user's own setting is kept
-    with video._quiet_sdl():
+    with quiet_sdl():
         assert os.environ["SDL_AUDIODRIVER"] == "pulseaudio" and os.environ["SDL_VIDEODRIVER"] == "dummy"
     assert os.environ["SDL_AUDIODRIVER"] == "pulseaudio"
 

@@ -18,37 +18,27 @@ arguments of either.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 
 import jax
 
 from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
+from sottac_jax.envs.families import FAMILIES, Family
 from sottac_jax.envs.gymnax_env import GymnaxEnv
 from sottac_jax.envs.mujoco import TASKS as MUJOCO_TASKS
 
-# Optional dependency of each adapter module: (module, pip package).
-_ADAPTERS = {
-    "gymnax": ("sottac_jax.envs.gymnax_env", "GymnaxEnv", "gymnax"),
-    "brax": ("sottac_jax.envs.brax_env", "BraxEnv", "brax mujoco-mjx"),
-    "gymnasium": ("sottac_jax.envs.gymnasium_env", "GymnasiumEnv", "gymnasium[box2d]"),
-    "native": ("sottac_jax.envs.native_env", "NativeEnv", "brax mujoco-mjx"),
-    "mujoco": ("sottac_jax.envs.mujoco.env", "MujocoEnv", "mujoco gymnasium[mujoco]"),
-}
 # Which physics steps a MuJoCo env: auto (native on a CPU-only machine, mjx where JAX has an accelerator),
 # native (MuJoCo's C engine on the host, where the task is ported: NATIVE_ENVS) or mjx (brax's MJX in the scan).
 PHYSICS = ("auto", "native", "mjx")
 
 
-def _adapter(prefix: str):
-    module, cls, package = _ADAPTERS[prefix]
-    try:
-        return getattr(importlib.import_module(module), cls)
-    except ImportError as err:
-        raise ImportError(f"{prefix} environments need the package(s) {package}: pip install {package} ({err})") from err
+def _adapter(family: str):
+    """The adapter class of ``family`` (a row of ``FAMILIES``), imported now."""
+    return FAMILIES[family].load()
 
 ENVS: dict[str, EnvSpec] = {
     "cartpole": EnvSpec(
         name="cartpole",
+        family="gymnax",
         make=lambda: GymnaxEnv.make("CartPole-v1", name="cartpole"),
         policy="linear_softmax",
         return_threshold=475.0,
@@ -58,6 +48,7 @@ ENVS: dict[str, EnvSpec] = {
     ),
     "lunarlander": EnvSpec(
         name="lunarlander",
+        family="gymnasium",
         make=lambda: _adapter("gymnasium").make("LunarLander-v3", name="lunarlander"),
         policy="linear_softmax",
         return_threshold=200.0,
@@ -68,6 +59,7 @@ ENVS: dict[str, EnvSpec] = {
     ),
     "reacher": EnvSpec(
         name="reacher",
+        family="brax",
         make=lambda: _adapter("brax").make("reacher", name="reacher", episode_length=50),
         native=lambda: _adapter("native").make("reacher", name="reacher", episode_length=50),
         physics="mjx",
@@ -80,6 +72,7 @@ ENVS: dict[str, EnvSpec] = {
     ),
     "humanoid": EnvSpec(
         name="humanoid",
+        family="brax",
         make=lambda: _adapter("brax").make("humanoid", name="humanoid", episode_length=1000),
         native=lambda: _adapter("native").make("humanoid", name="humanoid", episode_length=1000),
         physics="mjx",
@@ -92,11 +85,7 @@ ENVS: dict[str, EnvSpec] = {
     ),
 }
 
-PREFIXES: dict[str, str] = {
-    "gymnax": "any gymnax id, e.g. gymnax:Acrobot-v1",
-    "brax": "any brax env, e.g. brax:ant",
-    "gymnasium": "any gymnasium id, e.g. gymnasium:MountainCar-v0",
-}
+PREFIXES: dict[str, str] = {name: family.example for name, family in FAMILIES.items() if family.prefixed}
 
 
 def valid_names() -> str:
@@ -109,6 +98,7 @@ def valid_names() -> str:
 def _mujoco_spec(name: str) -> EnvSpec:
     return EnvSpec(
         name=name,
+        family="mujoco",
         make=lambda: _adapter("mujoco").make(name),
         policy="gaussian_mlp",
         return_threshold=None,
@@ -129,10 +119,11 @@ def _base_spec(name: str) -> EnvSpec:
         brax = prefix == "brax"
         return EnvSpec(
             name=name,
+            family=prefix,
             make=lambda: _adapter(prefix).make(env_id),
             policy="gaussian_mlp" if brax else "auto",
             return_threshold=None,
-            host=prefix == "gymnasium",
+            host=FAMILIES[prefix].host,
             side_by_side=not brax,
             description=f"{prefix} {env_id}",
             native=(lambda: _adapter("native").make(env_id)) if brax and env_id in NATIVE_ENVS else None,
@@ -236,22 +227,14 @@ def get_spec(name: str, physics: str | None = None, options: str = "") -> EnvSpe
         make = lambda: _adapter(family).make(env_id, name=name, **kwargs)  # noqa: E731
         spec = dataclasses.replace(spec, make=make, native=make if spec.native else None)
     if physics is not None and resolve_physics(name, physics) == "native":
-        return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native")
+        family = spec.family if spec.family == "mujoco" else "native"
+        return dataclasses.replace(spec, make=spec.native, host=True, side_by_side=True, physics="native",
+                                   family=family)
     return spec
 
 
 def _registered(prefix: str) -> list[str]:
-    if prefix == "gymnax":
-        import gymnax
-
-        return list(gymnax.registered_envs)
-    if prefix == "brax":
-        from sottac_jax.envs.brax_env import _brax_names
-
-        return _brax_names()
-    from sottac_jax.envs.gymnasium_env import _gym
-
-    return list(_gym().envs.registration.registry)
+    return FAMILIES[prefix].ids()
 
 
 def check_env(name: str) -> EnvSpec:
@@ -302,5 +285,5 @@ def make_env(name: str, physics: str | None = None, options: str = ""):
     return get_spec(name, physics, options).make()
 
 
-__all__ = ["ENVS", "MUJOCO_TASKS", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names", "model_record",
+__all__ = ["ENVS", "FAMILIES", "MUJOCO_TASKS", "Family", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names", "model_record",
            "check_physics", "get_spec", "make_env", "native_names", "parse_options", "resolve_physics", "valid_names"]

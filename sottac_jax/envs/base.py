@@ -26,6 +26,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from sottac_jax.envs.tasks import TASKS as BRAX_TASKS
+
 
 class EnvStep(NamedTuple):
     """One transition of one env; scalars except the observations."""
@@ -98,11 +100,13 @@ class EnvSpec:
     ``native`` builds the same task on native MuJoCo physics, stepped on the
     host (``sottac_jax.envs.native_env``), where it is ported; ``physics`` is
     which physics ``make`` builds (``None``: the env has no choice of physics).
+    ``family`` names its row of the family table (``sottac_jax.envs.families``).
     """
 
     name: str
     make: Callable[[], Any]
     policy: str
+    family: str = dataclasses.field(default="gymnax", kw_only=True)  # its row of envs.families.FAMILIES
     return_threshold: float | None
     host: bool = False
     side_by_side: bool = True
@@ -113,8 +117,35 @@ class EnvSpec:
     physics: str | None = None
 
 
-# brax envs whose task sottac_jax.envs.tasks ports and native MuJoCo physics steps (sottac_jax.envs.native_env).
-NATIVE_ENVS = ("reacher", "humanoid")
+# brax envs whose task sottac_jax.envs.tasks ports and native MuJoCo physics steps (sottac_jax.envs.native_env):
+# the tasks' own registry, read here without importing brax.
+NATIVE_ENVS = tuple(BRAX_TASKS)
+
+def native_ids() -> list[str]:
+    """The brax envs native physics steps (the ``native`` family's ids)."""
+    return list(NATIVE_ENVS)
+
+
+class RenderError(RuntimeError):
+    """An env cannot be rendered here (the message says why)."""
+
+
+def episode_states(env, act, seed: int, max_steps: int) -> list:
+    """One episode's states in a ``JaxEnv``, stepped without resets from ``reset(PRNGKey(seed))``;
+    ``act(obs) -> action``."""
+    reset = jax.jit(env.reset)
+    transition = jax.jit(env.transition)
+    key = jax.random.PRNGKey(seed)
+    state, obs = reset(key)
+    states = [state]
+    for t in range(max_steps):
+        out = transition(jax.random.fold_in(key, t), state, act(obs))
+        state, obs = out.state, out.obs
+        states.append(state)
+        if bool(out.terminated) or bool(out.truncated):
+            break
+    return states
+
 
 LISTED = 30  # a registry of at most this many ids is listed whole when nothing is close
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import os
 import warnings
 from typing import Any
 
@@ -22,7 +23,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
+from sottac_jax.envs.base import ActionSpace, EnvStep, RenderError, auto_reset, episode_states
 
 # Known start-up noise of our dependencies, not ours to show on every run: MJX's
 # optional Warp backend printing that it is not installed, and brax's notice
@@ -141,3 +142,21 @@ class BraxEnv:
         # calls (MJX's Cholesky) that run side by side can deadlock XLA:CPU's thread pool.
         key, stepped = jax.lax.optimization_barrier((key, stepped))
         return auto_reset(stepped, *self.reset(key))
+
+
+def mujoco_frames(brax_sys, states, name: str) -> list:
+    """Frames of ``states`` (brax pipeline states, or anything with their ``q`` and ``qd``) by MuJoCo's
+    renderer (``brax.io.image``), which needs an OpenGL context (``MUJOCO_GL=egl`` headless)."""
+    from brax.io import image
+
+    try:
+        return list(image.render_array(brax_sys, states, height=240, width=320))
+    except Exception as err:  # noqa: BLE001 - whatever the GL layer raised, said plainly
+        raise RenderError(f"{name} cannot be rendered here: MuJoCo's renderer found no OpenGL context "
+                          f"({type(err).__name__}: {str(err).splitlines()[0][:160]}); headless machines need "
+                          f"MUJOCO_GL=egl (MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset')})") from None
+
+
+def render_episode(env: BraxEnv, act, seed: int, max_steps: int) -> list:
+    """The episode run in MJX, its states drawn by MuJoCo's renderer."""
+    return mujoco_frames(env.env.sys, [s.pipeline_state for s in episode_states(env, act, seed, max_steps)], env.name)

@@ -21,9 +21,11 @@ gymnasium 1.x facts this relies on (checked against 1.3.0):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import difflib
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -163,3 +165,44 @@ class GymnasiumEnv:
         """``num_envs`` copies in a ``HostVectorEnv`` over ``num_workers`` processes (``None``: by the cores)."""
         workers = default_num_workers(num_envs) if num_workers is None else num_workers
         return HostVectorEnv(self, num_envs, workers)
+
+
+def registered_ids() -> list[str]:
+    """Every id gymnasium registers."""
+    return list(_gym().envs.registration.registry)
+
+
+@contextlib.contextmanager
+def quiet_sdl():
+    """pygame (gymnasium's renderer) starts SDL's audio and video drivers, and on a machine with
+    neither SDL writes ALSA errors and "XDG_RUNTIME_DIR is invalid" to stderr each time. Frames
+    drawn into an ``rgb_array`` need no device: SDL's dummy drivers, where ``SDL_AUDIODRIVER`` /
+    ``SDL_VIDEODRIVER`` are not set, while the renderer runs."""
+    added = [name for name in ("SDL_AUDIODRIVER", "SDL_VIDEODRIVER") if name not in os.environ]
+    os.environ.update({name: "dummy" for name in added})
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
+
+
+def render_episode(env: GymnasiumEnv, act, seed: int, max_steps: int) -> list[np.ndarray]:
+    """One episode's frames: the env made with ``render_mode="rgb_array"``, reset from ``seed``,
+    stepped with ``act(obs)`` (offset or clipped as in training) to its end or ``max_steps``."""
+    gymnasium = _gym()
+    recipe = env.recipe()
+    with quiet_sdl():
+        single = gymnasium.make(recipe.env_id, render_mode="rgb_array", **dict(recipe.make_kwargs))
+        try:
+            obs, _ = single.reset(seed=seed)
+            frames = [single.render()]
+            for _ in range(max_steps):
+                action = recipe.to_env_actions(np.asarray(act(np.asarray(obs, np.float32)))[None])[0]
+                obs, _, terminated, truncated, _ = single.step(action)
+                frames.append(single.render())
+                if terminated or truncated:
+                    break
+        finally:
+            single.close()
+    return frames

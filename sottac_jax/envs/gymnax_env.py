@@ -9,7 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset, unknown_id_hint
+from sottac_jax.envs.base import ActionSpace, EnvStep, RenderError, auto_reset, episode_states, unknown_id_hint
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -90,3 +90,35 @@ class GymnaxEnv:
     def step(self, key: chex.PRNGKey, state, action) -> EnvStep:
         k_step, k_reset = jax.random.split(key)
         return auto_reset(self.transition(k_step, state, action), *self.reset(k_reset))
+
+
+def registered_ids() -> list[str]:
+    """Every id gymnax registers."""
+    import gymnax
+
+    return list(gymnax.registered_envs)
+
+
+def render_episode(env: GymnaxEnv, act, seed: int, max_steps: int):
+    """CartPole-v1's episode run in gymnax, each state ``(x, ẋ, θ, θ̇)`` drawn by gymnasium's CartPole
+    renderer (the same dynamics, so the picture is the state); other gymnax envs have no renderer here."""
+    import numpy as np
+
+    if env.env_id != "CartPole-v1":
+        raise RenderError(f"{env.name} cannot be rendered: of gymnax's envs only CartPole-v1 has a renderer here")
+    import gymnasium
+
+    from sottac_jax.envs.gymnasium_env import quiet_sdl
+
+    states = episode_states(env, act, seed, max_steps)
+    with quiet_sdl():
+        single = gymnasium.make("CartPole-v1", render_mode="rgb_array")
+        try:
+            single.reset(seed=0)
+            frames = []
+            for s in states:
+                single.unwrapped.state = np.array([float(s.x), float(s.x_dot), float(s.theta), float(s.theta_dot)])
+                frames.append(single.render())
+        finally:
+            single.close()
+    return frames

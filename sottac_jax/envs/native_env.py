@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -261,3 +262,23 @@ class _Envs:
 
     def close(self):
         self.physics.close()
+
+
+def render_episode(env: NativeEnv, act, seed: int, max_steps: int) -> list:
+    """One episode of native physics (an evaluation env seeded with ``seed``), its ``(q, qd)`` per step
+    drawn by MuJoCo's renderer as brax draws its own states."""
+    from sottac_jax.envs.brax_env import mujoco_frames
+
+    vec = env.vector_env(1, 1)
+    try:
+        obs = vec.eval_reset([seed])
+        states = [SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0])]
+        for _ in range(max_steps):
+            obs, _, done = vec.eval_step(np.asarray(act(np.asarray(obs[0], np.float32)))[None])
+            states.append(SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0]))
+            if done[0]:
+                break
+    finally:
+        vec.close()
+    model = SimpleNamespace(mj_model=native_physics.model_with_sensors(env.env_id))  # what brax's renderer reads
+    return mujoco_frames(model, states, env.name)

@@ -10,9 +10,13 @@ mode. Frames come from each library's own renderer:
   dynamics, so the picture is the state);
 - brax/MJX envs (Reacher, Humanoid, ``brax:<name>``): the episode runs in
   MJX and ``brax.io.image.render_array`` draws its states with MuJoCo's
-  renderer, which needs an OpenGL context (``MUJOCO_GL=egl`` headless).
+  renderer, which needs an OpenGL context (``MUJOCO_GL=egl`` headless);
+  brax's envs on native physics likewise, from the native episode's states;
+- Gymnasium's MuJoCo tasks on native physics (``Hopper-v5``, ...): the
+  episode runs natively and Gymnasium's own renderer draws each state.
 
-Other envs raise ``VideoError`` saying why. The seeds' episodes follow one
+Each family's renderer is its adapter's ``render_episode``, named in
+``sottac_jax.envs.families``; other envs raise ``VideoError`` saying why. The seeds' episodes follow one
 another in one file; ``.gif`` is written with Pillow, ``.mp4`` with
 imageio's ffmpeg. A progress bar on stderr follows the episodes, and what
 ``record`` reports is read back from the written file (Pillow merges
@@ -21,21 +25,15 @@ identical consecutive frames of a gif into one shown longer).
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sottac_jax import envs
-from sottac_jax.envs.brax_env import BraxEnv
-from sottac_jax.envs.gymnasium_env import GymnasiumEnv
-from sottac_jax.envs.gymnax_env import GymnaxEnv
-from sottac_jax.envs.native_env import NativeEnv
-from sottac_jax.envs.native_physics import model_with_sensors
+from sottac_jax.envs.base import RenderError
 from sottac_jax.training import learner
 from sottac_jax.training.learner import LearnerSpec, PolicyView
 
@@ -43,8 +41,13 @@ FORMATS = (".gif", ".mp4")
 FPS = 30
 
 
-class VideoError(RuntimeError):
-    """The env cannot be rendered here (the message says why)."""
+# The env cannot be rendered here (the message says why): the adapters' own error.
+VideoError = RenderError
+
+
+def spec_of(config):
+    """The registry's spec of ``config``'s env, on its physics, with its options."""
+    return envs.get_spec(config.env, config.physics, config.env_options)
 
 
 def _lane(tree, i: int):
@@ -65,121 +68,18 @@ def _greedy(spec: LearnerSpec, saved, lane: int):
     return act
 
 
-@contextlib.contextmanager
-def _quiet_sdl():
-    """pygame (gymnasium's renderer) starts SDL's audio and video drivers, and on a machine with
-    neither SDL writes ALSA errors and "XDG_RUNTIME_DIR is invalid" to stderr each time. Frames
-    drawn into an ``rgb_array`` need no device: SDL's dummy drivers, where ``SDL_AUDIODRIVER`` /
-    ``SDL_VIDEODRIVER`` are not set, while the renderer runs."""
-    added = [name for name in ("SDL_AUDIODRIVER", "SDL_VIDEODRIVER") if name not in os.environ]
-    os.environ.update({name: "dummy" for name in added})
-    try:
-        yield
-    finally:
-        for name in added:
-            os.environ.pop(name, None)
-
-
-def _gymnasium_frames(env, act, seed: int, max_steps: int) -> list[np.ndarray]:
-    import gymnasium
-
-    recipe = env.recipe()
-    single = gymnasium.make(recipe.env_id, render_mode="rgb_array", **dict(recipe.make_kwargs))
-    try:
-        obs, _ = single.reset(seed=seed)
-        frames = [single.render()]
-        for _ in range(max_steps):
-            action = recipe.to_env_actions(np.asarray(act(jnp.asarray(obs, jnp.float32)))[None])[0]
-            obs, _, terminated, truncated, _ = single.step(action)
-            frames.append(single.render())
-            if terminated or truncated:
-                break
-    finally:
-        single.close()
-    return frames
-
-
-def _jax_states(env, act, seed: int, max_steps: int) -> list:
-    """One episode's states in a JAX env, stepped without resets."""
-    reset = jax.jit(env.reset)
-    transition = jax.jit(env.transition)
-    key = jax.random.PRNGKey(seed)
-    state, obs = reset(key)
-    states = [state]
-    for t in range(max_steps):
-        out = transition(jax.random.fold_in(key, t), state, act(obs))
-        state, obs = out.state, out.obs
-        states.append(state)
-        if bool(out.terminated) or bool(out.truncated):
-            break
-    return states
-
-
-def _cartpole_frames(states) -> list[np.ndarray]:
-    import gymnasium
-
-    single = gymnasium.make("CartPole-v1", render_mode="rgb_array")
-    try:
-        single.reset(seed=0)
-        frames = []
-        for s in states:
-            single.unwrapped.state = np.array([float(s.x), float(s.x_dot), float(s.theta), float(s.theta_dot)])
-            frames.append(single.render())
-    finally:
-        single.close()
-    return frames
-
-
-def _native_states(env: NativeEnv, act, seed: int, max_steps: int) -> list:
-    """One episode of native physics (an evaluation env seeded with ``seed``), its ``(q, qd)`` per step."""
-    vec = env.vector_env(1, 1)
-    try:
-        obs = vec.eval_reset([seed])
-        states = [SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0])]
-        for _ in range(max_steps):
-            obs, _, done = vec.eval_step(np.asarray(act(jnp.asarray(obs[0], jnp.float32)))[None])
-            states.append(SimpleNamespace(q=vec.eval_fields["qpos"][0], qd=vec.eval_fields["qvel"][0]))
-            if done[0]:
-                break
-    finally:
-        vec.close()
-    return states
-
-
-def _brax_frames(brax_sys, states, name: str) -> list[np.ndarray]:
-    """Frames of ``states`` (brax pipeline states, or anything with their ``q`` and ``qd``) by MuJoCo's renderer."""
-    from brax.io import image
-
-    try:
-        return list(image.render_array(brax_sys, states, height=240, width=320))
-    except Exception as err:  # noqa: BLE001 - whatever the GL layer raised, said plainly
-        raise VideoError(f"{name} cannot be rendered here: MuJoCo's renderer found no OpenGL context "
-                         f"({type(err).__name__}: {str(err).splitlines()[0][:160]}); headless machines need "
-                         f"MUJOCO_GL=egl (MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset')})") from None
-
-
 def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.ndarray]:
     """The frames of one greedy episode of lane ``lane`` of a loaded checkpoint."""
     config = saved.config
-    env = envs.get_spec(config.env, config.physics, config.env_options).make()
+    env = spec_of(config).make()
     spec = LearnerSpec.from_config(config, env)
     act = _greedy(spec, saved, lane)
     steps = max_steps or env.max_episode_steps
     seed = int(config.seeds[lane % len(config.seeds)])
-    if isinstance(env, GymnasiumEnv):
-        with _quiet_sdl():
-            return _gymnasium_frames(env, act, seed, steps)
-    if isinstance(env, GymnaxEnv) and env.env_id == "CartPole-v1":
-        states = _jax_states(env, act, seed, steps)
-        with _quiet_sdl():
-            return _cartpole_frames(states)
-    if isinstance(env, BraxEnv):
-        return _brax_frames(env.env.sys, [s.pipeline_state for s in _jax_states(env, act, seed, steps)], env.name)
-    if isinstance(env, NativeEnv):
-        model = SimpleNamespace(mj_model=model_with_sensors(env.env_id))  # what brax's renderer reads of a system
-        return _brax_frames(model, _native_states(env, act, seed, steps), env.name)
-    raise VideoError(f"{config.env} cannot be rendered: only gymnasium envs, gymnax CartPole-v1 and brax envs "
-                     "have a renderer here")
+    renderer = envs.FAMILIES[spec_of(config).family].load("renderer")
+    if renderer is None:
+        raise VideoError(f"{config.env} cannot be rendered: its family ({spec_of(config).family}) has no renderer here")
+    return renderer(env, act, seed, steps)
 
 
 def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: int = FPS, progress: bool = False):

@@ -23,4 +23,11 @@ from sottac_jax.envs.mujoco.walker2d import Walker2d
 TASKS = {cls.env_id: cls for cls in (Hopper, HalfCheetah, Walker2d, Ant, Swimmer, InvertedPendulum,
                                      InvertedDoublePendulum, Reacher, Pusher, Humanoid, HumanoidStandup)}
 
-__all__ = ["TASKS"]
+
+
+def task_ids() -> list[str]:
+    """Gymnasium's ids of the ported tasks."""
+    return list(TASKS)
+
+
+__all__ = ["TASKS", "task_ids"]

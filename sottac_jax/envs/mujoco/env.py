@@ -325,4 +325,46 @@ class MujocoVectorEnv:
         self.close_eval()
 
 
-__all__ = ["MujocoEnv", "MujocoEnvs", "MujocoVectorEnv", "check_task_id", "registered_limit"]
+def render_episode(env: MujocoEnv, act, seed: int, max_steps: int) -> list[np.ndarray]:
+    """One episode of an evaluation env seeded with ``seed`` (``act(obs)``, clipped as in training), each
+    state drawn by Gymnasium's own renderer of the task: its env made with ``render_mode="rgb_array"``,
+    the state put in with ``mj_setState`` and ``mj_forward``. Needs an OpenGL context (``MUJOCO_GL=egl``
+    headless)."""
+    import os
+
+    import gymnasium
+    import mujoco
+
+    from sottac_jax.envs.base import RenderError
+
+    vec = env.vector_env(1, 1)
+    try:
+        obs = vec.eval_reset([seed])
+        rows = [vec._eval.physics.state[0].copy()]
+        for _ in range(max_steps):
+            obs, _, done = vec.eval_step(np.asarray(act(np.asarray(obs[0], np.float32)))[None])
+            rows.append(vec._eval.physics.state[0].copy())
+            if done[0]:
+                break
+    finally:
+        vec.close()
+    options = {k: v for k, v in env.options}
+    single = gymnasium.make(env.env_id, render_mode="rgb_array", max_episode_steps=env.max_episode_steps, **options)
+    try:
+        single.reset(seed=seed)
+        model, data = single.unwrapped.model, single.unwrapped.data
+        frames = []
+        for row in rows:
+            mujoco.mj_setState(model, data, row, mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_forward(model, data)
+            frames.append(single.render())
+    except Exception as err:  # noqa: BLE001 - whatever the GL layer raised, said plainly
+        raise RenderError(f"{env.name} cannot be rendered here: MuJoCo's renderer failed ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:160] if str(err) else ''}); headless machines need "
+                          f"MUJOCO_GL=egl (MUJOCO_GL is {os.environ.get('MUJOCO_GL', 'unset')})") from None
+    finally:
+        single.close()
+    return frames
+
+
+__all__ = ["MujocoEnv", "MujocoEnvs", "MujocoVectorEnv", "check_task_id", "registered_limit", "render_episode"]
