@@ -7,6 +7,9 @@ agree exactly today):
 
 - the spaces, the registered time limit, ``dt`` and the options (names and
   defaults) are Gymnasium's;
+- the task's functions on Gymnasium's own data against Gymnasium's ``step``
+  evaluated there, at states far off those play visits and at the adjacent
+  floats where its termination flips (every healthy bound, to the last bit);
 - step for step: from the native env's state put into Gymnasium's
   (``mj_setState`` of the ``mjSTATE_INTEGRATION`` row, then ``mj_forward``:
   at an episode's start only, where Gymnasium's env has just run
@@ -56,6 +59,13 @@ UNUSED_GYMNASIUM_OPTIONS = {"HumanoidStandup-v5": {"uph_cost_weight"}}
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(autouse=True)
+def _mujoco_log_in_tmp(tmp_path, monkeypatch):
+    """MuJoCo appends its warnings (half_cheetah.xml's deprecated ``settotalmass``, the divergences forced here)
+    to ``MUJOCO_LOG.TXT`` in the working directory: the test's temporary one, not the checkout."""
+    monkeypatch.chdir(tmp_path)
 
 
 def gym_env(env_id: str, limit: int, **options):
@@ -177,7 +187,8 @@ def test_spaces_limits_and_option_defaults_are_gymnasiums(env_id):
     ours = {f.name: f.default for f in dataclasses.fields(TASKS[env_id]) if f.name != "model" and not f.kw_only}
     theirs = {name: p.default for name, p in inspect.signature(gym_class(env_id).__init__).parameters.items()
               if p.kind is p.POSITIONAL_OR_KEYWORD and name != "self"}
-    theirs = {k: v for k, v in theirs.items() if k not in NOT_TASK_OPTIONS | UNUSED_GYMNASIUM_OPTIONS.get(env_id, set())}
+    left_out = NOT_TASK_OPTIONS | UNUSED_GYMNASIUM_OPTIONS.get(env_id, set())
+    theirs = {k: v for k, v in theirs.items() if k not in left_out}
     assert ours == theirs
 
 
@@ -209,23 +220,141 @@ def test_step_for_step_as_gymnasium_through_episode_ends(env_id):
         assert counts == {"terminated": 0, "truncated": 2 * (STEPS // limit)}, counts
 
 
+# -- the task's functions at chosen states ---------------------------------------------------------
+
+
+class GymAtState:
+    """Gymnasium's env evaluated at a state without stepping: its own ``step`` with ``do_simulation`` made
+    ``ctrl`` set, ``mj_forward`` and ``mj_rnePostConstraint`` (the fields a step leaves, at the state given;
+    the velocity terms are 0, "before" being the same state)."""
+
+    def __init__(self, env_id: str, **options):
+        self.env = gymnasium.make(env_id, disable_env_checker=True, **options)
+        self.env.reset(seed=0)
+        u = self.u = self.env.unwrapped
+
+        def do_simulation(ctrl, n_frames):
+            u.data.ctrl[:] = ctrl
+            mujoco.mj_forward(u.model, u.data)
+            mujoco.mj_rnePostConstraint(u.model, u.data)
+
+        u.do_simulation = do_simulation
+
+    def step(self, state, action):
+        nq = self.u.model.nq
+        self.u.set_state(state[:nq], state[nq:])
+        return self.u.step(action)
+
+    def terminated(self, state, action) -> bool:
+        return self.step(state, action)[2]
+
+
+# offsets along one coordinate at which the task is evaluated, out to where a bound or clip may lie
+OFFSETS = (1e-3, 1e-2, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 1e3, np.inf)
+
+
+def chosen_states(gym: GymAtState, bases, action) -> tuple[list, list]:
+    """``bases`` moved along every ``qpos``/``qvel`` coordinate, both ways, by ``OFFSETS``; where Gymnasium's
+    termination flips, the two adjacent floats it flips between, found by bisection (so a bound, and whether it
+    is open or closed, is pinned to the last bit). Returns the states and the bounds ``(coordinate, lo, hi)``."""
+    states, bounds = [], []
+    for base in bases:
+        start = gym.terminated(base, action)
+        for j in range(len(base)):
+            for sign in (1.0, -1.0):
+                same = base[j]
+                for offset in OFFSETS:
+                    state = base.copy()
+                    state[j] = base[j] + sign * offset
+                    states.append(state)
+                    if gym.terminated(state, action) == start:
+                        same = state[j]
+                        continue
+                    if np.isfinite(state[j]):
+                        lo, hi = same, state[j]  # start's value at lo, the other at hi
+                        while True:
+                            mid = lo + (hi - lo) / 2
+                            if mid in (lo, hi):
+                                break
+                            probe = base.copy()
+                            probe[j] = mid
+                            lo, hi = (mid, hi) if gym.terminated(probe, action) == start else (lo, mid)
+                        for value in (lo, hi):
+                            state = base.copy()
+                            state[j] = value
+                            states.append(state)
+                        bounds.append((j, lo, hi))
+                    break
+    return states, bounds
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_task_at_chosen_states_is_gymnasiums(env_id):
+    """The task's functions on the fields of Gymnasium's own data, against Gymnasium's ``step`` evaluated there
+    (``GymAtState``), at states far off the ones play visits: two reset states moved along every coordinate out
+    to 1e3 and infinity (the observation's clips, the contact costs' ranges, the finite checks), and at the
+    adjacent floats where Gymnasium's termination flips (every healthy bound along a coordinate, to the last bit:
+    its value and whether it is open or closed). Observation, reward, ``info`` to float64 round-off (NaN where
+    Gymnasium's is NaN), termination exactly; the bounds found are the task's own where it terminates."""
+    task = MujocoEnv.make(env_id).task
+    gym = GymAtState(env_id)
+    try:
+        rng = np.random.default_rng(5)
+        space = MujocoEnv.make(env_id).action_space
+        action = random_actions(space, rng, ())
+        bases = []
+        for seed in (1, 2):
+            gym.env.reset(seed=seed)
+            bases.append(np.concatenate([gym.u.data.qpos, gym.u.data.qvel]))
+        with np.errstate(all="ignore"):
+            states, bounds = chosen_states(gym, bases, action)
+            pairs = Pairs()
+            fields = {name: [] for name in task.fields}
+            want = []
+            for state in states:
+                g_obs, g_reward, g_terminated, _, g_info = gym.step(state, action)
+                for name in task.fields:
+                    fields[name].append(np.array(getattr(gym.u.data, name), np.float64))
+                want.append((g_obs, g_reward, g_terminated, g_info))
+            fields = {name: np.stack(v) for name, v in fields.items()}
+            actions = np.broadcast_to(action, (len(states),) + action.shape)
+            obs = task.observation(np, fields)
+            reward, info = task.reward(np, fields, fields, actions)
+            terminated = np.asarray(task.terminated(np, fields), bool)
+        for i, (g_obs, g_reward, g_terminated, g_info) in enumerate(want):
+            assert bool(terminated[i]) == g_terminated, (
+                f"{env_id} at qpos, qvel = {states[i].tolist()}: terminated {terminated[i]}, "
+                f"Gymnasium's {g_terminated}")
+            pairs.add("observation", obs[i], g_obs)
+            pairs.add("reward", reward[i], g_reward)
+            for key in info:
+                pairs.add(f"info[{key!r}]", info[key][i], g_info[key])
+        pairs.check(env_id)
+        assert bool(bounds) == can_terminate(task), bounds
+    finally:
+        gym.env.close()
+
+
 # -- the reset's distribution ----------------------------------------------------------------------
 
 
 def native_resets(env_id: str, num: int = RESETS, batch: int = 250, **options) -> np.ndarray:
-    """``[num, nq + nv]`` of native resets: one ``reset`` of ``batch`` envs, then same-step resets (a limit of
-    one step: every step resets every env, its k-th draw)."""
+    """``[num, nq + nv]`` of native resets: ``reset`` of ``batch`` envs under fresh seeds, then one step (a limit of
+    one step: every env truncates and resets in the step, its second draw), and again."""
     envs = MujocoEnv.make(env_id, max_episode_steps=1, **options).envs(batch, 2)
+    zero = np.zeros((batch, envs.model.nu))
+
+    def now():
+        return np.concatenate([envs.physics.component("qpos"), envs.physics.component("qvel")], axis=1)
+
     try:
-        envs.reset(np.arange(batch) + 12345)
-        zero = np.zeros((batch, envs.model.nu))
         rows = []
-        while True:
-            rows.append(np.concatenate([envs.physics.component("qpos"), envs.physics.component("qvel")], axis=1))
-            if len(rows) * batch >= num:
-                break
+        for first in range(12345, 12345 + num, 2 * batch):
+            envs.reset(np.arange(first, first + batch))
+            rows.append(now())
             _, _, _, truncated, *_ = envs.step(zero)
             assert truncated.all()
+            rows.append(now())
         return np.concatenate(rows)[:num]
     finally:
         envs.close()
@@ -279,9 +408,10 @@ def check_same_distribution(env_id: str, ours: np.ndarray, theirs: np.ndarray) -
 
 @pytest.mark.parametrize("env_id", IDS)
 def test_the_reset_distribution_is_gymnasiums(env_id):
-    """2000 native resets (first and same-step ones) against 2000 seeded resets of Gymnasium's env, ``qpos`` and
-    ``qvel`` per coordinate: constants equal, otherwise Kolmogorov-Smirnov and the means at a Bonferroni-corrected
-    level, the spreads and (uniform-like coordinates) the bounds (``check_same_distribution``)."""
+    """2000 native resets (the first ones of 1000 seeds, and their same-step second ones) against 2000 seeded
+    resets of Gymnasium's env, ``qpos`` and ``qvel`` per coordinate: constants equal, otherwise Kolmogorov-Smirnov
+    and the means at a Bonferroni-corrected level, the spreads and (uniform-like coordinates) the bounds
+    (``check_same_distribution``)."""
     check_same_distribution(env_id, native_resets(env_id), gym_resets(env_id))
 
 
@@ -349,7 +479,8 @@ def test_a_diverged_simulation_is_reset_as_in_gymnasium(env_id):
     actions = 0.2 * random_actions(desc.action_space, np.random.default_rng(3), (6, 3), beyond=0.0)
     pairs = Pairs()
     try:
-        forced.reset([4, 5, 6]), free.reset([4, 5, 6])
+        forced.reset([4, 5, 6])
+        free.reset([4, 5, 6])
         g.reset(seed=0)
         put_state(g, forced.physics.state[1])
         for t, action in enumerate(actions):
@@ -372,7 +503,8 @@ def test_a_diverged_simulation_is_reset_as_in_gymnasium(env_id):
             for name, x, y in zip(("obs", "reward", "terminated", "truncated", "final_obs"), out, ref):
                 np.testing.assert_array_equal(x[[0, 2]], y[[0, 2]], err_msg=f"{env_id} step {t}: {name}")
             for key in info:
-                np.testing.assert_array_equal(info[key][[0, 2]], ref[5][key][[0, 2]], err_msg=f"{env_id} step {t}: {key}")
+                np.testing.assert_array_equal(info[key][[0, 2]], ref[5][key][[0, 2]],
+                                              err_msg=f"{env_id} step {t}: {key}")
             if t >= 3:
                 assert not np.array_equal(final_obs[1], ref[4][1])
         assert (forced.diverged, free.diverged) == (1, 0)
@@ -381,7 +513,9 @@ def test_a_diverged_simulation_is_reset_as_in_gymnasium(env_id):
         assert g.unwrapped.data.warning.number[bad].sum() == 1  # Gymnasium's simulation was reset once
         pairs.check(env_id)
     finally:
-        forced.close(), free.close(), g.close()
+        forced.close()
+        free.close()
+        g.close()
 
 
 @pytest.mark.parametrize("value", [1e12, np.inf, np.nan])
@@ -422,8 +556,8 @@ OPTION_CASES = [
                     contact_force_range=(-0.5, 0.5), main_body="torso")),
     ("Ant-v5", dict(exclude_current_positions_from_observation=False, terminate_when_unhealthy=False,
                     healthy_reward=2.0, ctrl_cost_weight=0.1)),
-    ("Swimmer-v5", dict(ctrl_cost_weight=0.1, forward_reward_weight=0.5, exclude_current_positions_from_observation=False,
-                        reset_noise_scale=0.3)),
+    ("Swimmer-v5", dict(ctrl_cost_weight=0.1, forward_reward_weight=0.5,
+                        exclude_current_positions_from_observation=False, reset_noise_scale=0.3)),
     ("InvertedPendulum-v5", dict(reset_noise_scale=0.05, frame_skip=4)),
     ("InvertedDoublePendulum-v5", dict(healthy_reward=1.0, reset_noise_scale=0.2)),
     ("Reacher-v5", dict(reward_dist_weight=2.0, reward_control_weight=0.5, frame_skip=3)),

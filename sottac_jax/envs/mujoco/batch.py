@@ -189,13 +189,16 @@ class MjBatch:
         ``mj_step`` s, then (``rne_post``) ``mj_rnePostConstraint``. Returns ``[B]`` bool: the
         simulations MuJoCo reset during the step because their state went bad."""
         self.state[:, self._components["ctrl"]] = ctrl
-        before = self._warnings["number"][:, DIVERGENCE_WARNINGS].sum(axis=1)
+        # Zeroed first: MuJoCo's reset of a diverged simulation (mj_resetData) zeroes them and then
+        # counts that one, so a rise over the count before would miss a second divergence.
+        counts = self._warnings["number"]
+        counts[:, DIVERGENCE_WARNINGS] = 0
         self._check(self._lib.mjb_step(self._b, None, 0, frame_skip, _STAGE_NONE), None)
         if rne_post:
             self._check(self._lib.mjb_apply(self._b, None, 0, self._rne, None, 0), None)
             # mjb_apply leaves the copied-out fields as they were: a call that computes nothing copies them again
             self._check(self._lib.mjb_forward(self._b, None, 0, _STAGE_NONE), None)
-        return self._warnings["number"][:, DIVERGENCE_WARNINGS].sum(axis=1) > before
+        return self._warnings["number"][:, DIVERGENCE_WARNINGS].sum(axis=1) > 0
 
 
 _COMPONENT = {"time": "TIME", "qpos": "QPOS", "qvel": "QVEL", "qacc_warmstart": "WARMSTART", "ctrl": "CTRL"}

@@ -36,7 +36,7 @@ from sottac_jax.envs.base import ActionSpace
 from sottac_jax.envs.host_vector import StepResult, usable_cores
 from sottac_jax.envs.mujoco import TASKS
 from sottac_jax.envs.mujoco.batch import MjBatch
-from sottac_jax.envs.mujoco.task import file_hash, load_model, make_task, model_path
+from sottac_jax.envs.mujoco.task import check_options, file_hash, load_model, make_task, model_path
 
 STATE_COMPONENTS = ("qpos", "qvel", "ctrl")  # task fields read from the state rows (exact) rather than outputs
 
@@ -86,12 +86,12 @@ class MujocoEnv:
         if not (isinstance(max_episode_steps, int) and not isinstance(max_episode_steps, bool)
                 and max_episode_steps >= 1):
             raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
-        key = tuple(sorted(options.items()))
+        key = tuple(sorted(check_options(TASKS[env_id], options).items()))  # lists as tuples: hashable
         task, model = _task_and_model(env_id, key)
         low = tuple(float(v) for v in np.float32(model.actuator_ctrlrange[:, 0]))
         high = tuple(float(v) for v in np.float32(model.actuator_ctrlrange[:, 1]))
         space = ActionSpace(discrete=False, action_dim=int(model.nu), low=low, high=high)
-        return cls(env_id=env_id, name=name or env_id, obs_dim=task.observation_size(), action_space=space,
+        return cls(env_id=env_id, name=name or env_id, obs_dim=task.observation_size(model), action_space=space,
                    max_episode_steps=max_episode_steps, options=key)
 
     @property
@@ -191,15 +191,17 @@ class MujocoEnvs:
         self.diverged += int(diverged.sum())
         obs = final_obs
         done = terminated | truncated
+        fields = after
         if auto_reset and done.any():
             which = np.flatnonzero(done)
             self._reset(which)
             fresh = self._read()
-            for name in after:
-                after[name][which] = fresh[name][which]
+            # new arrays: info's values may be views of this step's fields
+            fields = {name: np.where(done.reshape((-1,) + (1,) * (v.ndim - 1)), fresh[name], v)
+                      for name, v in after.items()}
             obs = final_obs.copy()
-            obs[which] = self.task.observation(np, {k: v[which] for k, v in after.items()})
-        self.fields = after
+            obs[which] = self.task.observation(np, {k: v[which] for k, v in fields.items()})
+        self.fields = fields
         return obs, np.asarray(reward, np.float64), terminated, truncated, final_obs, info, diverged
 
     # -- the exact state -----------------------------------------------------------------

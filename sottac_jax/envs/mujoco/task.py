@@ -167,7 +167,7 @@ def check_range(name: str, value, lower_inclusive: bool = True) -> tuple[float, 
 def check_options(cls, options: dict) -> dict:
     """``options`` checked against the task's keyword arguments (its dataclass fields but ``model``):
     unknown names, wrong types and out-of-range values raise ``ValueError`` saying what is allowed."""
-    known = {f.name: f for f in dataclasses.fields(cls) if f.name != "model"}
+    known = {f.name: f for f in dataclasses.fields(cls) if not f.kw_only}  # kw-only: read off the model
     unknown = sorted(set(options) - set(known))
     if unknown:
         raise ValueError(f"{cls.env_id} has no option(s) {', '.join(unknown)}; its options: {', '.join(known)}")
@@ -236,9 +236,10 @@ class GymTask:
         """Seconds per env step: ``timestep · frame_skip`` (Gymnasium's ``dt``)."""
         return self.model.timestep * self.frame_skip
 
-    def observation_size(self) -> int:
-        """The observation's width (from a zero state of the model's sizes)."""
-        return int(np.shape(self.observation(np, zero_fields(self)))[-1])
+    def observation_size(self, model=None) -> int:
+        """The observation's width (from a zero state of the model's sizes; ``model`` the task's
+        ``MjModel`` where it is at hand, else loaded)."""
+        return int(np.shape(self.observation(np, zero_fields(self, model)))[-1])
 
     def terminated(self, xp, after: Fields):
         """Never (the time limit alone ends an episode) unless the task says otherwise."""
@@ -264,11 +265,11 @@ class GymTask:
 
 
 
-def zero_fields(task) -> dict[str, np.ndarray]:
+def zero_fields(task, model=None) -> dict[str, np.ndarray]:
     """Every field ``task`` reads, zero, at its model's sizes (for shapes)."""
     import mujoco
 
-    model = load_model(task.xml_file)
+    model = load_model(task.xml_file) if model is None else model
     data = mujoco.MjData(model)
     return {name: np.zeros_like(np.asarray(getattr(data, name), np.float64)) for name in task.fields}
 
