@@ -63,7 +63,7 @@ class TrainConfig:
     physics: str = _field(
         "auto", f"physics of a MuJoCo env: {', '.join(envs.PHYSICS)} (native on a CPU-only machine, mjx "
         f"with an accelerator); native ports: {', '.join(envs.NATIVE_ENVS)} and Gymnasium's MuJoCo ids "
-        f"({', '.join(envs.MUJOCO_TASKS)}: native only)", group="run",
+        f"({', '.join(envs.MUJOCO_TASKS)}; MJX cannot load {' or '.join(envs.MJX_UNSUPPORTED)})", group="run",
     )
     env_options: str = _field(
         "", "Gymnasium's keyword arguments of a MuJoCo task or gymnasium:<id>, as name=value pairs joined by "

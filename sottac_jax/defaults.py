@@ -130,6 +130,11 @@ GYM_MUJOCO_DEFAULTS = dict(
     eval_every=4,
 )
 ENV_DEFAULTS.update({env_id: GYM_MUJOCO_DEFAULTS for env_id in envs.MUJOCO_TASKS})
+# ACGN2 with its trust-region step on the suite: humanoid's (decisions/humanoid.md: "ACGN2's trust-region
+# step") with TRPO's GAE λ 0.95 and advantage standardisation, so that the two differ only in the curvature.
+DEFAULTS.update({(env_id, "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True,
+                                         gae_lambda=0.95, normalize_advantages=True)
+                 for env_id in envs.MUJOCO_TASKS})
 
 # What defines the published algorithms, on every env (under the (env, method)
 # overrides): TRPO as Tianshou's mujoco_trpo.py and Schulman et al. (KL bound

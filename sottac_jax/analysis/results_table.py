@@ -55,6 +55,7 @@ class Row:
     reported: str = ""  # a recorded row without per-seed finals: its figures as they were reported
     threshold: float | None = None  # the env's return threshold, where it has one
     curve_steps: int | None = None  # where the mean over seeds of the training return first reaches it
+    greedy: tuple[float, ...] = ()  # the greedy policy's final return per seed, where the record has it
 
 
 def flag(name: str) -> str:
@@ -69,7 +70,7 @@ def _config_flags(changed: dict) -> list[str]:
         elif isinstance(value, (tuple, list)):
             out.append(" ".join([flag(name), *map(str, value)]))
         else:
-            out.append(f"{flag(name)} {value}")
+            out.append(f"{flag(name)} {shlex.quote(str(value))}")
     return out
 
 
@@ -86,6 +87,7 @@ def read_run(out_dir) -> Row:
     if summary.get("status") != "complete":
         raise ValueError(f"{out_dir}: status {summary.get('status')!r}; only a complete run has final returns")
     by_seed = {s["seed"]: s["final_return"] for s in summary["seeds"]}
+    greedy = {s["seed"]: s.get("final_greedy_return") for s in summary["seeds"]}
     missing = [s for s in config.seeds if by_seed.get(s) is None]
     if missing:
         raise ValueError(f"{out_dir}: summary.json has no final return for seeds {missing}")
@@ -109,7 +111,9 @@ def read_run(out_dir) -> Row:
                finals=tuple(float(by_seed[s]) for s in config.seeds), budget_steps=int(summary["budget_steps"]),
                machine=machine, command=" ".join(command + _config_flags(changed)),
                not_default=tuple(f"{k}={_plain(v)}" for k, v in changed.items()),
-               threshold=summary.get("return_threshold"), curve_steps=summary.get("mean_curve_steps_to_threshold"))
+               threshold=summary.get("return_threshold"), curve_steps=summary.get("mean_curve_steps_to_threshold"),
+               greedy=(tuple(float(greedy[s]) for s in config.seeds)
+                       if all(greedy.get(s) is not None for s in config.seeds) else ()))
 
 
 def _plain(value):
@@ -170,15 +174,15 @@ def markdown(rows: list[Row]) -> str:
     d = decimals(rows)
     thresholds = {r.threshold for r in rows if r.threshold is not None}
     curve = len(thresholds) == 1 and any(r.curve_steps is not None for r in rows)
-    head = "| method | final return, mean ± std | median | IQM [95 % CI] | seeds | final per seed "
+    head = "| method | final return, mean ± std | greedy, mean ± std | median | IQM [95 % CI] | seeds | final per seed "
     if curve:
         head += f"| mean curve ≥ {thresholds.pop():g} (steps) "
     lines = [head + "| budget (steps per seed) | machine, code | command |",
-             "|---" * (9 + curve) + "|"]
+             "|---" * (10 + curve) + "|"]
     for row in rows:
         reach = (f" {'never' if row.curve_steps is None else f'{row.curve_steps:,}'} |" if curve else "")
         if not row.finals:
-            lines.append(f"| {row.method} | {row.reported} | – | – | {len(row.seeds)}: {_seeds(row.seeds)} "
+            lines.append(f"| {row.method} | {row.reported} | – | – | – | {len(row.seeds)}: {_seeds(row.seeds)} "
                          f"| not recorded |{reach} {row.budget_steps:,} | {row.machine} | `{row.command}` |")
             continue
         s = row_stats(row)
@@ -186,11 +190,16 @@ def markdown(rows: list[Row]) -> str:
         iqm = "–" if s["iqm"] is None else f"{number(s['iqm'], d)} [{number(s['ci'][0], d)}, {number(s['ci'][1], d)}]"
         method = row.method + (f" (not at its defaults: {', '.join(row.not_default)})" if row.not_default else "")
         per_seed = ", ".join(number(v, d) for v in row.finals)
-        lines.append(f"| {method} | **{number(s['mean'], d)}{spread}** | {number(s['median'], d)} | {iqm} "
+        greedy = "–"
+        if row.greedy:
+            g_spread = f" ± {number(statistics.stdev(row.greedy), d)}" if len(row.greedy) > 1 else ""
+            greedy = f"{number(statistics.fmean(row.greedy), d)}{g_spread}"
+        lines.append(f"| {method} | **{number(s['mean'], d)}{spread}** | {greedy} | {number(s['median'], d)} | {iqm} "
                      f"| {len(row.seeds)}: {_seeds(row.seeds)} | {per_seed} |{reach} {row.budget_steps:,} "
                      f"| {row.machine} | `{row.command}` |")
-    notes = ["Final return: fresh episodes after the budget, one value per seed; ± is the sample standard "
-             "deviation over seeds (ddof 1). IQM: the 25 %-trimmed mean, with a 95 % BCa bootstrap interval "
+    notes = ["Final return: fresh episodes after the budget, one value per seed, actions sampled from the "
+             "policy; greedy: the same episodes' starts with the policy's mean (SB3's protocol; – where the "
+             "record has none); ± is the sample standard deviation over seeds (ddof 1). IQM: the 25 %-trimmed mean, with a 95 % BCa bootstrap interval "
              "over seeds (`sottac_jax.stats`)."]
     if curve:
         notes.append("Mean curve: the first step at which the mean over seeds of the training episodes' "

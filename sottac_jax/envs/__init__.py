@@ -24,6 +24,7 @@ import jax
 from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
 from sottac_jax.envs.families import FAMILIES, Family
 from sottac_jax.envs.gymnax_env import GymnaxEnv
+from sottac_jax.envs.mujoco import MJX_UNSUPPORTED
 from sottac_jax.envs.mujoco import TASKS as MUJOCO_TASKS
 
 # Which physics steps a MuJoCo env: auto (native on a CPU-only machine, mjx where JAX has an accelerator),
@@ -109,6 +110,14 @@ def _mujoco_spec(name: str) -> EnvSpec:
     )
 
 
+def _on_mjx(spec: EnvSpec, kwargs: dict) -> EnvSpec:
+    """A native MuJoCo task's spec on MJX: in the scan, one CPU device (MJX's batched Cholesky on two
+    devices at once deadlocks XLA:CPU's thread pool; see ``EnvSpec.side_by_side``)."""
+    name = spec.name
+    return dataclasses.replace(spec, make=lambda: _adapter("mujoco_mjx").make(name, name=name, **kwargs), host=False,
+                               side_by_side=False, physics="mjx", family="mujoco_mjx")
+
+
 def _base_spec(name: str) -> EnvSpec:
     if name in ENVS:
         return ENVS[name]
@@ -146,9 +155,10 @@ def check_physics(name: str, physics: str) -> None:
     if spec.physics is None and physics != "auto":
         raise ValueError(f"physics {physics} applies to the MuJoCo environments (reacher, humanoid, brax:<name>); "
                          f"{name} has its own simulator: leave physics at auto")
-    if name in MUJOCO_TASKS and physics == "mjx":
-        raise ValueError(f"{name} runs on native physics only here (MuJoCo's C batch): leave physics at auto or "
-                         "native; brax:<name> envs run on MJX")
+    if name in MUJOCO_TASKS and physics == "mjx" and name in MJX_UNSUPPORTED:
+        loadable = [t for t in MUJOCO_TASKS if t not in MJX_UNSUPPORTED]
+        raise ValueError(f"MJX cannot load {name}'s model (its PGS solver): run it on native physics; the tasks "
+                         f"MJX runs: {', '.join(loadable)}")
     if physics == "native" and spec.native is None:
         raise ValueError(f"native physics has no port of {name}; ported: {', '.join(native_names())} "
                          "(physics mjx steps any brax env)")
@@ -162,8 +172,8 @@ def resolve_physics(name: str, physics: str = "auto") -> str | None:
     spec = _base_spec(name)
     if spec.physics is None:
         return None
-    if physics == "auto" and name in MUJOCO_TASKS:
-        return "native"
+    if physics == "auto" and name in MUJOCO_TASKS:  # MJX where JAX has an accelerator and MJX loads the model
+        return "mjx" if jax.default_backend() != "cpu" and name not in MJX_UNSUPPORTED else "native"
     if physics == "auto":
         return "native" if spec.native is not None and jax.default_backend() == "cpu" else "mjx"
     return physics
@@ -221,6 +231,8 @@ def get_spec(name: str, physics: str | None = None, options: str = "") -> EnvSpe
     the registered one (MJX), which is what validation and the env's shapes need."""
     spec = _base_spec(name)
     kwargs = check_options(name, options)
+    if name in MUJOCO_TASKS and physics is not None and resolve_physics(name, physics) == "mjx":
+        return _on_mjx(spec, kwargs)
     if kwargs:
         env_id = name.partition(":")[2] if name.startswith("gymnasium:") else name
         family = "gymnasium" if name.startswith("gymnasium:") else "mujoco"
@@ -271,11 +283,12 @@ def model_record(name: str, options: str = "") -> dict | None:
 ENV_METRIC_PREFIX = "env_"  # metrics.csv's columns of an env's own numbers: env_reward_forward, env_diverged
 
 
-def env_metric_names(name: str) -> tuple[str, ...]:
+def env_metric_names(name: str, physics: str = "auto") -> tuple[str, ...]:
     """The numbers env ``name`` reports per step besides its reward (``metrics.csv`` has a column
     ``env_<name>`` of each, its mean over an iteration's steps; ``diverged`` is a count): Gymnasium's
-    ``info`` numbers and the simulations MuJoCo reset, for the native MuJoCo tasks; none elsewhere."""
-    if name in MUJOCO_TASKS:
+    ``info`` numbers and the simulations MuJoCo reset, for the native MuJoCo tasks on native physics;
+    none elsewhere (the scan reports rewards only)."""
+    if name in MUJOCO_TASKS and resolve_physics(name, physics) == "native":
         return ("diverged",) + MUJOCO_TASKS[name].metric_names
     return ()
 
@@ -285,5 +298,5 @@ def make_env(name: str, physics: str | None = None, options: str = ""):
     return get_spec(name, physics, options).make()
 
 
-__all__ = ["ENVS", "FAMILIES", "MUJOCO_TASKS", "Family", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names", "model_record",
+__all__ = ["ENVS", "FAMILIES", "MJX_UNSUPPORTED", "MUJOCO_TASKS", "Family", "NATIVE_ENVS", "PHYSICS", "ActionSpace", "EnvSpec", "EnvStep", "GymnaxEnv", "JaxEnv", "check_env", "check_options", "env_metric_names", "model_record",
            "check_physics", "get_spec", "make_env", "native_names", "parse_options", "resolve_physics", "valid_names"]

@@ -68,6 +68,10 @@ FAMILIES: dict[str, Family] = {
         Family("mujoco", "sottac_jax.envs.mujoco.env:MujocoEnv", "mujoco gymnasium[mujoco]", host=True,
                prefixed=False, example="Gymnasium's MuJoCo tasks on MuJoCo's C engine, e.g. Hopper-v5",
                list_ids="sottac_jax.envs.mujoco:task_ids", renderer="sottac_jax.envs.mujoco.env:render_episode"),
+        # the same tasks on MJX, in the scan; an episode is drawn from a native replay of its policy
+        Family("mujoco_mjx", "sottac_jax.envs.mujoco.mjx_env:MjxEnv", "mujoco-mjx gymnasium[mujoco]", host=False,
+               prefixed=False, example="Gymnasium's MuJoCo tasks on MJX (--physics mjx)",
+               list_ids="sottac_jax.envs.mujoco:mjx_ids", renderer=None),
     )
 }
 

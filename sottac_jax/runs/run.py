@@ -281,7 +281,7 @@ class _Loop:
         write_config(out_dir, plan.config, plan.grid)
         self.checkpoints = Checkpoints(out_dir, plan.options.keep_checkpoints, plan.options.checkpoint_every,
                                        self.start_step)
-        self.sinks.append(MetricsCsv(out_dir / "metrics.csv", metric_columns(plan.grid, plan.config.env),
+        self.sinks.append(MetricsCsv(out_dir / "metrics.csv", metric_columns(plan.grid, plan.config),
                                      self.log.rows))
         if plan.options.tensorboard:
             self.sinks.append(TensorBoard(out_dir, plan.grid, plan.points, plan.seeds))

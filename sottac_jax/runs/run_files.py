@@ -28,16 +28,16 @@ TIMING_COLUMNS = ("chunk", "env_steps", "chunk_s", "eval_s", "wall_s")
 HP_PREFIX = "hp_"
 
 
-def env_columns(env: str) -> list[str]:
-    """``metrics.csv``'s columns of env ``env``'s own numbers (``env_diverged``, ``env_reward_forward``, ...)."""
+def env_columns(config: TrainConfig) -> list[str]:
+    """``metrics.csv``'s columns of the env's own numbers (``env_diverged``, ``env_reward_forward``, ...)."""
     from sottac_jax import envs
 
-    return [envs.ENV_METRIC_PREFIX + n for n in envs.env_metric_names(env)]
+    return [envs.ENV_METRIC_PREFIX + n for n in envs.env_metric_names(config.env, config.physics)]
 
 
-def metric_columns(grid, env: str = "") -> list[str]:
-    """``metrics.csv``'s header for a run over ``grid`` (empty for a single run) of env ``env``."""
-    return list(METRIC_COLUMNS) + [HP_PREFIX + n for n in grid] + (env_columns(env) if env else [])
+def metric_columns(grid, config: TrainConfig | None = None) -> list[str]:
+    """``metrics.csv``'s header for a run over ``grid`` (empty for a single run) of ``config``'s env."""
+    return list(METRIC_COLUMNS) + [HP_PREFIX + n for n in grid] + (env_columns(config) if config else [])
 
 
 def lane_rows(seed: int, chunk: int, k: int, lane: int, metrics: IterationMetrics, ev: EvalMetrics | None,
@@ -101,7 +101,7 @@ def plot_learning_curve(path: Path, title: str, rows: list[dict], seeds, thresho
 
 def write_run(out_dir: Path, config: TrainConfig, rows: list[dict], timing: list[dict], summary: dict, threshold):
     """A finished run's files; ``summary.json`` last, so its status covers the rest."""
-    write_metrics(out_dir / "metrics.csv", rows, env_columns(config.env))
+    write_metrics(out_dir / "metrics.csv", rows, env_columns(config))
     write_timing(out_dir / "timing.csv", timing)
     title = f"{config.env} / {config.method}: mean ± std over {len(config.seeds)} seeds"
     plot_learning_curve(out_dir / "learning_curve.png", title, rows, list(config.seeds), threshold)

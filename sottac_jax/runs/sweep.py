@@ -125,7 +125,7 @@ def write_sweep(out_dir: Path, config: TrainConfig, grid, points, seeds, log, su
     """A finished sweep's files; ``summary.json`` last, so its status covers the rest."""
     names = list(grid)
     write_metrics(out_dir / "metrics.csv", log.rows,
-                  extra_columns=[HP_PREFIX + n for n in names] + env_columns(config.env))
+                  extra_columns=[HP_PREFIX + n for n in names] + env_columns(config))
     write_timing(out_dir / "timing.csv", log.timing)
     by_point = sorted(summary["points"], key=lambda e: e["point"])
     columns = names + list(SWEEP_COLUMNS) + [f"steps_to_threshold_{s}" for s in seeds]

@@ -25,9 +25,19 @@ TASKS = {cls.env_id: cls for cls in (Hopper, HalfCheetah, Walker2d, Ant, Swimmer
 
 
 
+# The tasks MJX cannot load (mjx.put_model: the PGS solver is not implemented); mjx_env.loadable_ids finds
+# the same by trying, and tests/test_mujoco_mjx.py holds the two equal.
+MJX_UNSUPPORTED = ("Humanoid-v5", "HumanoidStandup-v5")
+
+
+def mjx_ids() -> list[str]:
+    """The ported tasks ``--physics mjx`` runs."""
+    return [env_id for env_id in TASKS if env_id not in MJX_UNSUPPORTED]
+
+
 def task_ids() -> list[str]:
     """Gymnasium's ids of the ported tasks."""
     return list(TASKS)
 
 
-__all__ = ["TASKS", "task_ids"]
+__all__ = ["MJX_UNSUPPORTED", "TASKS", "mjx_ids", "task_ids"]

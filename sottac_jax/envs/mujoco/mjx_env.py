@@ -13,11 +13,14 @@ truncating. A reset is ``mj_resetData`` (``mjx.make_data``), the task's
 ``reset_state`` of draws from ``jax.random`` (``U[0, 1)`` or standard normal,
 as its ``reset_draws`` says), then ``mjx.forward``.
 
-MJX is float32 and its solver is not the C engine's, so the two agree to
-float32 round-off for the first steps and part later (chaos);
-``tests/test_mujoco_mjx.py`` holds the tolerance. MJX cannot load a model
-that uses the PGS solver (Humanoid-v5, HumanoidStandup-v5): ``make`` says
-which tasks do load. As MuJoCo's ``mj_step`` does, a simulation whose
+MJX is float32 and its constraint solver is not the C engine's, so the two
+agree to float32 tolerance for the first steps from the same state and part
+later (``tests/test_mujoco_mjx.py`` holds the tolerance). Ant parts at its
+first ground contact: MJX turns a contact's tangent frame otherwise than the
+C engine does, and Ant's friction cone is pyramidal, so its friction forces
+differ at once. MJX cannot load a model on the PGS solver (Humanoid-v5,
+HumanoidStandup-v5: ``UNSUPPORTED``): ``make`` raises ``ValueError`` naming
+the tasks that load. As MuJoCo's ``mj_step`` does, a simulation whose
 ``qpos`` or ``qvel`` went bad (not finite, or beyond ``mjMAXVAL``) is reset
 to ``mj_resetData``'s state before its next substep, and goes on from there.
 """
@@ -33,15 +36,30 @@ import jax
 import jax.numpy as jnp
 
 from sottac_jax.envs.base import ActionSpace, EnvStep, auto_reset
-from sottac_jax.envs.mujoco import TASKS
+from sottac_jax.envs.mujoco import MJX_UNSUPPORTED, TASKS
 from sottac_jax.envs.mujoco.env import MujocoEnv, _task_and_model
 
+# The ported tasks MJX (mujoco-mjx 4.1) cannot load: their models use the PGS solver, which
+# ``mjx.put_model`` refuses (NotImplementedError). A constant for the registry, which must not load
+# models to list what ``--physics mjx`` accepts; ``loadable_ids`` finds the same by trying every
+# task, and the tests hold the two equal.
+UNSUPPORTED = MJX_UNSUPPORTED
 MJ_MAXVAL = 1e10  # mjMAXVAL: MuJoCo resets a simulation with a qpos, qvel or qacc beyond it (mj_checkPos/Vel/Acc)
 
 
 def _mjx():
-    from mujoco import mjx
+    """``mujoco.mjx``, imported without its notice that the optional Warp backend is not installed."""
+    import contextlib
+    import io
 
+    from sottac_jax.envs.brax_env import _NOISE
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(_NOISE):
+            print(line)
     return mjx
 
 
@@ -74,13 +92,8 @@ def loadable_ids() -> tuple[str, ...]:
 def read_fields(task, data) -> dict[str, jax.Array]:
     """The mjData fields ``task`` reads, under MuJoCo's names, from an MJX ``Data`` (MJX keeps some,
     ``cinert`` and ``cfrc_ext`` among them, in its backend's ``data._impl``)."""
-    out = {}
-    for name in task.fields:
-        if hasattr(data, name):
-            out[name] = getattr(data, name)
-        else:
-            out[name] = getattr(data._impl, name)
-    return out
+    own = {f.name for f in dataclasses.fields(data)}  # not hasattr: MJX forwards (deprecated) to data._impl
+    return {name: getattr(data, name) if name in own else getattr(data._impl, name) for name in task.fields}
 
 
 def _bad(x):
@@ -124,8 +137,8 @@ class MjxEnv:
         try:
             _mjx_model(env_id, native.options)
         except NotImplementedError as err:
-            raise ValueError(f"MJX cannot load {env_id}'s model ({type(err).__name__}: {err}; MJX has no PGS "
-                             f"solver); the tasks MJX loads: {', '.join(loadable_ids())}") from err
+            raise ValueError(f"MJX cannot load {env_id}'s model (mjx.put_model: {type(err).__name__}: {err}); "
+                             f"the tasks MJX loads: {', '.join(loadable_ids())}") from err
         return cls(env_id=env_id, name=native.name, obs_dim=native.obs_dim, action_space=native.action_space,
                    max_episode_steps=native.max_episode_steps, options=native.options)
 
@@ -143,13 +156,18 @@ class MjxEnv:
         return self.task.observation(jnp, read_fields(self.task, data)).astype(jnp.float32)
 
     def reset_data(self, qpos, qvel, forward: bool = True):
-        """``mj_resetData``, ``qpos``/``qvel`` set, ``mj_forward``: a reset's MJX ``Data``. Without
-        ``forward`` the derived fields stay ``mj_resetData``'s zeros: enough to step from (a step's
-        first ``mjx.forward`` computes them), not to observe or reward."""
+        """``mj_resetData``, ``qpos``/``qvel`` set, ``mj_forward``: a reset's MJX ``Data``.
+
+        ``mj_forward`` leaves ``qpos`` as it was set, where MJX's kinematics
+        writes the free joints' quaternions back normalised (the reset noise
+        leaves Ant's off the unit sphere, and its observation shows them): the
+        set ``qpos`` is put back. Without ``forward`` the derived fields stay
+        ``mj_resetData``'s zeros: enough to step from (a step's first
+        ``mjx.forward`` computes them), not to observe or reward."""
         model, template = _mjx_model(self.env_id, self.options)
-        data = template.replace(qpos=jnp.asarray(qpos, template.qpos.dtype),
-                                qvel=jnp.asarray(qvel, template.qvel.dtype))
-        return _mjx().forward(model, data) if forward else data
+        qpos = jnp.asarray(qpos, template.qpos.dtype)
+        data = template.replace(qpos=qpos, qvel=jnp.asarray(qvel, template.qvel.dtype))
+        return _mjx().forward(model, data).replace(qpos=qpos) if forward else data
 
     def reset(self, key: chex.PRNGKey):
         """``key -> (state, obs [obs_dim])``: the task's reset noise drawn from ``key``."""
@@ -207,8 +225,8 @@ class MjxEnv:
 
 
 def unsupported_ids() -> tuple[str, ...]:
-    """The ported tasks MJX cannot load (``loadable_ids``' complement)."""
+    """The ported tasks MJX cannot load, found by trying (``loadable_ids``' complement; ``UNSUPPORTED``)."""
     return tuple(e for e in TASKS if e not in loadable_ids())
 
 
-__all__ = ["MJ_MAXVAL", "MjxEnv", "MjxState", "loadable_ids", "read_fields", "unsupported_ids"]
+__all__ = ["MJ_MAXVAL", "UNSUPPORTED", "MjxEnv", "MjxState", "loadable_ids", "read_fields", "unsupported_ids"]
