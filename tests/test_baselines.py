@@ -361,6 +361,7 @@ def test_linear_policy_on_continuous_actions_is_refused():
                  marks=pytest.mark.slow),  # the critic's options are checked value by value in the default suite
     ("ppo", dict(policy="mlp"), 49_152, 150.0),
 ])
+@pytest.mark.run
 def test_new_methods_learn_cartpole(method, overrides, steps, threshold):
     config = default_config("cartpole", method, seeds=(42, 7), total_steps=steps, eval_episodes=8, **overrides)
     driver = JaxDriver(config.validate(), envs.make_env("cartpole"), LaneMesh())

@@ -28,7 +28,7 @@ from sottac_jax.runs.run import VOLATILE_SUMMARY_KEYS
 
 ROOT = Path(__file__).resolve().parent.parent
 # One worker for the module: its reference runs (module fixtures) are then made once.
-pytestmark = pytest.mark.xdist_group("checkpoints")
+pytestmark = [pytest.mark.run, pytest.mark.xdist_group("checkpoints")]
 # 200 chunks of 2 iterations x 128 steps: long enough to stop on purpose, a second or two to run.
 # TD(0) rather than the default GAE: ACGN2 then ends the 51 k-step run below 500, so that the
 # fresh episodes of `evaluate` can be told from the run's own by their returns.

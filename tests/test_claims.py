@@ -8,6 +8,8 @@ import pytest
 from sottac_jax.analysis import claims
 from sottac_jax.config import TrainConfig
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 METHODS = ("vanilla", "npg", "acgn1", "acgn2")
 
 

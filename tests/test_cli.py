@@ -12,6 +12,8 @@ from experiments import sweep as sweep_cli
 from experiments import train as train_cli
 from sottac_jax.defaults import default_config
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 
 def _args(argv):
     return train_cli.build_parser(argv).parse_args(argv)

@@ -13,6 +13,8 @@ from sottac_jax import stats
 from sottac_jax.analysis.compare import COLUMNS, comparison, write_comparison
 from sottac_jax.config import TrainConfig
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 
 def test_probability_of_improvement_counts_pairs_and_half_ties():
     assert stats.probability_of_improvement([1, 2, 3], [0, 0, 0]) == 1.0

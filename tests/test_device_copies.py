@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import json
 import os
 import subprocess
@@ -17,6 +19,8 @@ PROGRAM = r"""
 import json, sys
 import sottac_jax, jax, jax.numpy as jnp, numpy as np
 from sottac_jax.training.lanes import LaneMesh
+
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 
 cache = sys.argv[1]
 if cache != "off":

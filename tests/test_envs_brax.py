@@ -23,6 +23,8 @@ from sottac_jax.envs import make_env  # noqa: E402
 from sottac_jax.envs.base import EnvStep  # noqa: E402
 from sottac_jax.envs.brax_env import BraxEnv  # noqa: E402
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 N_ENVS = 2
 HORIZON = 52  # one truncation (after the 50th step) and two steps into the next episode
 ACTION_SCALE = 10.0  # far outside [-1, 1]: the env must clip

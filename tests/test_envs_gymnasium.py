@@ -279,6 +279,7 @@ def test_run_experiment_end_to_end(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "metrics.csv").exists()
 
 
+@pytest.mark.run
 def test_resume_restores_the_learners_and_restarts_the_envs(tmp_path, monkeypatch):
     """A host env (a Box2D world, here gymnasium's CartPole for speed) cannot be saved:
     the learners continue exactly, the envs start again."""

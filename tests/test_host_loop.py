@@ -19,6 +19,8 @@ from sottac_jax.runs.summaries import mean_curve_steps_to_threshold, per_seed_cu
 from sottac_jax.training.episodes import EvalMetrics
 from sottac_jax.training.learner import IterationMetrics
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 K = 4  # iterations per chunk
 
 

@@ -25,6 +25,8 @@ from sottac_jax.training.episodes import EpisodeStats, Transition
 from sottac_jax.training.lanes import seed_keys
 from sottac_jax.training.learner import HParams, LearnerSpec
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 SEEDS = (42, 100, 2026, 777, 1234)
 
 

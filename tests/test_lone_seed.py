@@ -16,6 +16,8 @@ import pytest
 
 from experiments import train as train_cli
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 # Small, but a batch large enough (16 envs x 64 steps, a 32-32 critic on every sample) for a
 # width-one vmap's rounding to show.
 FLAGS = ["--quiet", "--num-envs", "16", "--rollout-steps", "64", "--critic-hidden", "32", "32",

@@ -40,7 +40,7 @@ from sottac_jax.envs.mujoco import TASKS  # noqa: E402
 from sottac_jax.envs.mujoco.env import MujocoEnv  # noqa: E402
 from sottac_jax.envs.mujoco.mjx_env import UNSUPPORTED, MjxEnv, MjxState, loadable_ids, unsupported_ids  # noqa: E402
 
-pytestmark = pytest.mark.xdist_group("mujoco_mjx")  # one worker compiles the shared rollout
+pytestmark = [pytest.mark.run, pytest.mark.xdist_group("mujoco_mjx")]  # one worker compiles the shared rollout
 
 ATOL = 1e-5  # |MJX − native| of InvertedPendulum's observations and rewards, 5 steps from the same state
 RTOL = 2e-4  # |MJX − native| / (1 + |native|) of any task's, up to 5 steps from the same state

@@ -32,7 +32,7 @@ from brax_rollouts import N_ENVS, XDIST_GROUP
 from sottac_jax.envs import native_physics, tasks
 
 N_STEPS = 10
-pytestmark = pytest.mark.xdist_group(XDIST_GROUP)  # with test_tasks: one worker compiles the live rollouts (slow)
+pytestmark = [pytest.mark.run, pytest.mark.xdist_group(XDIST_GROUP)]  # with test_tasks: one worker compiles the live rollouts (slow)
 # Max |native - MJX| allowed after each of the first 10 env steps (module docstring: measured x ~10).
 _TOL = {
     "humanoid": {"qpos": 4e-5, "qvel": 1.2e-3, "xpos": 5e-6, "xquat": 1.2e-5, "xipos": 6e-6, "ximat": 2.5e-5,

@@ -12,6 +12,8 @@ from sottac_jax.analysis.phases import phase_seconds
 from sottac_jax.defaults import default_config
 from sottac_jax.training.drivers import Driver, make_driver
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 CONFIG = dict(seeds=(1, 2), num_envs=4, rollout_steps=16, critic_hidden=(8,), total_steps=4 * 16 * 4,
               iterations_per_chunk=2)
 

@@ -16,6 +16,8 @@ from sottac_jax.defaults import default_config
 from sottac_jax.runs.run import resume, run_sweep
 from tiny import CHUNK_STEPS, FLAGS, TINY  # the programs are tiny.py's
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 STEPS = 2 * CHUNK_STEPS  # two chunks
 
 

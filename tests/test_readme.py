@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import pytest
+
 import re
+import shlex
 from pathlib import Path
 
 import jax
 import jax.flatten_util
 import numpy as np
+
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -31,7 +36,7 @@ def _commands(module: str) -> list[list[str]]:
     """The argument lists of the README's ``python -m experiments.<module>`` lines, comments dropped."""
     block = next(b for b in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S) if "--resume" in b)
     prefix = f"python -m experiments.{module} "
-    return [line.split("#")[0].split()[3:] for line in block.splitlines() if line.startswith(prefix)]
+    return [shlex.split(line.split("#")[0])[3:] for line in block.splitlines() if line.startswith(prefix)]
 
 
 def test_the_readme_resumes_and_extends_runs_its_own_commands_made():

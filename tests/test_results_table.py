@@ -19,6 +19,8 @@ from experiments import results_table as command
 from sottac_jax.actors.methods import METHODS
 from sottac_jax.analysis import results_table
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "docs" / "results" / f"{env}.md" for env in ("cartpole", "lunarlander", "reacher", "humanoid")]
 README = ROOT / "README.md"

@@ -194,6 +194,8 @@ import sys, json
 import sottac_jax, jax
 from sottac_jax.defaults import default_config
 from sottac_jax.runs.run import run_sweep
+
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 devices, env, seeds, grid, kw = json.loads(sys.argv[2])
 assert jax.device_count() == devices, jax.devices()
 kw["critic_hidden"] = tuple(kw["critic_hidden"])

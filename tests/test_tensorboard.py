@@ -12,6 +12,8 @@ from experiments import train as cli
 from sottac_jax.runs.run_files import METRIC_COLUMNS
 from sottac_jax.runs.tensorboard import AXES, TAGS
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 
 def _events(folder):
     """``{tag: {step: value}}`` from the TFRecord event files in ``folder``."""

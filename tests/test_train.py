@@ -23,6 +23,8 @@ from sottac_jax.training.drivers import JaxDriver
 from sottac_jax.training.lanes import LaneMesh, config_lanes
 from sottac_jax.training.learner import HParams, LearnerSpec
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 TINY = dict(tiny.TINY, total_steps=2 * tiny.CHUNK_STEPS)  # two chunks (the programs are tiny.py's)
 
 

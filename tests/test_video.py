@@ -10,6 +10,8 @@ import pytest
 from sottac_jax.envs.gymnasium_env import quiet_sdl
 from sottac_jax.runs import video
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 
 def _frames():
     a, b, c = (np.full((8, 12, 3), v, np.uint8) for v in (0, 120, 250))
