@@ -22,7 +22,9 @@ from sottac_jax.analysis import results_table
 pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 
 ROOT = Path(__file__).resolve().parent.parent
-PAGES = [ROOT / "docs" / "results" / f"{env}.md" for env in ("cartpole", "lunarlander", "reacher", "humanoid")]
+# Every results page with a generated table (the env pages: the paper's four and the MuJoCo suite's).
+PAGES = sorted(p for p in (ROOT / "docs" / "results").glob("*.md")
+               if "<!-- generated: python -m experiments.results_table" in p.read_text())
 README = ROOT / "README.md"
 
 
@@ -201,7 +203,7 @@ def test_every_results_page_is_what_its_command_gives():
 
 
 def test_the_summary_line_of_a_page_is_each_methods_mean_and_sample_std(tmp_path):
-    rows = results_table.page_rows(PAGES[3])  # humanoid: recorded finals, and rows reported without them
+    rows = results_table.page_rows(ROOT / "docs" / "results" / "humanoid.md")  # recorded finals, and rows reported without them
     line = next(ln for ln in results_table.summary_markdown([("h.md", rows)]).splitlines() if ln.startswith("| [h"))
     cells = [c.strip() for c in line.strip("|").split("|")][1:]
     for method, cell in zip(METHODS, cells):
