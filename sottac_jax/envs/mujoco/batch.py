@@ -179,6 +179,8 @@ class MjBatch:
         ptr, n, keep = self._ids(ids)
         if n == 0:
             return
+        # mj_resetData itself, not only its state: it also zeroes the derived fields mj_forward does not
+        # compute (cfrc_ext, which Gymnasium's reset observation of Ant and Humanoid reads as zero)
         self._check(self._lib.mjb_reset(self._b, ptr, n, None, _STAGE_NONE), keep)
         self.state[keep, self._components["qpos"]] = qpos
         self.state[keep, self._components["qvel"]] = qvel

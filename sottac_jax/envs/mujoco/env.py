@@ -139,9 +139,12 @@ class MujocoEnvs:
         self.diverged = 0  # simulations MuJoCo reset because their state went bad, since the first reset
         self._draws = task.reset_draws()
 
-    def _read(self) -> dict[str, np.ndarray]:
-        out = {name: self.physics.component(name).copy() for name in self.task.fields if name in STATE_COMPONENTS}
-        out.update({name: view.copy() for name, view in self._outputs.items()})
+    def _read(self, which=None) -> dict[str, np.ndarray]:
+        """Copies of the fields the task reads, of every env or of the envs ``which``."""
+        rows = slice(None) if which is None else which
+        out = {name: self.physics.component(name)[rows].copy() for name in self.task.fields
+               if name in STATE_COMPONENTS}
+        out.update({name: view[rows].copy() for name, view in self._outputs.items()})
         return out
 
     def _reset(self, which: np.ndarray) -> None:
@@ -195,12 +198,12 @@ class MujocoEnvs:
         if auto_reset and done.any():
             which = np.flatnonzero(done)
             self._reset(which)
-            fresh = self._read()
-            # new arrays: info's values may be views of this step's fields
-            fields = {name: np.where(done.reshape((-1,) + (1,) * (v.ndim - 1)), fresh[name], v)
-                      for name, v in after.items()}
+            fresh = self._read(which)
+            fields = {name: v.copy() for name, v in after.items()}  # new arrays: info's values may be views
+            for name, v in fields.items():
+                v[which] = fresh[name]
             obs = final_obs.copy()
-            obs[which] = self.task.observation(np, {k: v[which] for k, v in fields.items()})
+            obs[which] = self.task.observation(np, fresh)
         self.fields = fields
         return obs, np.asarray(reward, np.float64), terminated, truncated, final_obs, info, diverged
 
