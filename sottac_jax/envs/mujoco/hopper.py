@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
-from sottac_jax.envs.mujoco.task import GymTask, control_cost, in_open
+from sottac_jax.envs.mujoco.task import in_open
+from sottac_jax.envs.mujoco.walking import PlanarWalker
 
 
 @dataclasses.dataclass(frozen=True)
-class Hopper(GymTask):
+class Hopper(PlanarWalker):
     """hopper.xml (RK4, dt 0.002 × 4). Observation ``qpos[1:]`` (5), ``clip(qvel, ±10)`` (6).
 
     Reward ``w_f Δqpos[0]/dt + healthy_reward·healthy − w_c Σa²``; healthy:
@@ -19,8 +20,6 @@ class Hopper(GymTask):
     """
 
     env_id = "Hopper-v5"
-    metric_names = ("x_position", "z_distance_from_origin", "x_velocity", "reward_forward", "reward_ctrl",
-                    "reward_survive")
 
     xml_file: str = "hopper.xml"
     frame_skip: int = 4
@@ -34,25 +33,9 @@ class Hopper(GymTask):
     reset_noise_scale: float = 5e-3
     exclude_current_positions_from_observation: bool = True
 
-    def observation(self, xp, d):
-        position = d["qpos"][..., 1:] if self.exclude_current_positions_from_observation else d["qpos"]
-        return xp.concatenate([position, xp.clip(d["qvel"], -10, 10)], axis=-1)
-
     def healthy(self, xp, d):
+        """Gymnasium's ``is_healthy`` (open intervals)."""
         state = xp.concatenate([d["qpos"], d["qvel"]], axis=-1)[..., 2:]
         return (xp.all(in_open(xp, state, self.healthy_state_range), axis=-1)
                 & in_open(xp, d["qpos"][..., 1], self.healthy_z_range)
                 & in_open(xp, d["qpos"][..., 2], self.healthy_angle_range))
-
-    def reward(self, xp, before, after, action):
-        x_velocity = (after["qpos"][..., 0] - before["qpos"][..., 0]) / self.dt
-        forward = self.forward_reward_weight * x_velocity
-        survive = self.healthy(xp, after) * self.healthy_reward
-        ctrl = control_cost(xp, self.ctrl_cost_weight, action)
-        info = {"x_position": after["qpos"][..., 0],
-                "z_distance_from_origin": after["qpos"][..., 1] - self.model.init_qpos[1],
-                "x_velocity": x_velocity, "reward_forward": forward, "reward_ctrl": -ctrl, "reward_survive": survive}
-        return forward + survive - ctrl, info
-
-    def terminated(self, xp, after):
-        return ~self.healthy(xp, after) & self.terminate_when_unhealthy
