@@ -812,6 +812,59 @@ def print_task(env_id: str, record: dict, num_envs: list[int], threads: int) -> 
         print(f"  note: {note}")
 
 
+PAGE_MARK = "<!-- generated: python -m experiments.bench_envs --page {page} --record {record} -->"
+PAGE_END = "<!-- end generated -->"
+
+
+def page_markdown(record: dict, record_path: str) -> str:
+    """The speed page's tables of a record: per task, env-steps/s of each executor at each env count
+    (median of the repeats, wall clock), then the ratios the targets are stated in."""
+    machine = record.get("machine", {})
+    load = record.get("machine", {}).get("load_average_end")
+    lines = [f"`{' '.join(record['command'])}` on {machine.get('cpu', '?')}, {machine.get('cpu_count', '?')} cores, "
+             f"{record['date']} (code {str(machine.get('git_commit', '?'))[:7]}); {record['threads']} threads for the "
+             f"native path, EnvPool and the floor; median of {record['repeats']} repeats of "
+             f"{record['steps']:,} env steps with uniformly random actions and auto-reset"
+             + (f"; load average at the end {load[0]:.1f}" if load else "") + ". Record: "
+             f"[{pathlib.Path(record_path).name}]({pathlib.Path(record_path).relative_to('docs/results')})."]
+    if record.get("note"):
+        lines.append(f"Note: {record['note']}.")
+    for env_id, task in record["tasks"].items():
+        points, sizes = task["points"], [int(n) for n in task["points"]]
+        present = [(k, label) for k, label in EXECUTORS if any(k in points[str(n)]["executors"] for n in sizes)]
+        lines += ["", f"**{env_id}** (frame skip {task.get('frame_skip')}), env-steps/s:", "",
+                  "| executor | " + " | ".join(f"{n} envs" for n in sizes) + " |",
+                  "|---" * (len(sizes) + 1) + "|"]
+        for kind, label in present:
+            cells = [_fmt_rate(points[str(n)]["executors"].get(kind, {}).get("median")) for n in sizes]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        for name, a, b in RATIOS:
+            cells = []
+            for n in sizes:
+                ex = points[str(n)]["executors"]
+                x, y = ex.get(a, {}).get("median"), ex.get(b, {}).get("median")
+                cells.append(f"{x / y:.2f}×" if x and y else "–")
+            if any(c != "–" for c in cells):
+                lines.append(f"| *{name}* | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_page(page: str, record_path: str) -> None:
+    """Replace ``page``'s generated block (its marker names this command) with the record's tables."""
+    path = pathlib.Path(page)
+    text = path.read_text()
+    mark = PAGE_MARK.format(page=page, record=record_path)
+    if mark not in text:
+        raise SystemExit(f"{page} has no line {mark!r}: add it (and {PAGE_END!r} after it) where the tables go")
+    head, rest = text.split(mark, 1)
+    if PAGE_END not in rest:
+        raise SystemExit(f"{page}: no {PAGE_END!r} after the generated marker")
+    tail = rest.split(PAGE_END, 1)[1]
+    record = json.loads(pathlib.Path(record_path).read_text())
+    path.write_text(head + mark + "\n" + page_markdown(record, record_path) + "\n" + PAGE_END + tail)
+    print(f"wrote {page}")
+
+
 def print_profile(env_id: str, entry: dict, num_envs: int, threads: int) -> None:
     if "parts" not in entry:
         print(f"\n{env_id} profile: {entry.get('error', 'no result')}")
@@ -870,9 +923,14 @@ def main(argv=None) -> int:
     parser.add_argument("--profile-threads", type=int, nargs="+",
                         help="threads of the profile (default: 1, by CPU time, and --threads, by wall time)")
     parser.add_argument("--out", default="docs/results/speed/bench_envs.json", help="the JSON record")
+    parser.add_argument("--page", metavar="PAGE", help="write PAGE's generated tables from --record (runs nothing)")
+    parser.add_argument("--record", default="docs/results/speed/bench_envs.json", help="with --page: the record")
     args = parser.parse_args(argv)
     if args.worker:
         return worker(json.loads(args.worker))
+    if args.page:
+        write_page(args.page, args.record)
+        return 0
 
     from sottac_jax.envs.mujoco import TASKS
 
