@@ -643,3 +643,41 @@ def test_an_unknown_id_or_limit_raises():
     for bad in (0, -5, 2.5, True):
         with pytest.raises(ValueError, match="max_episode_steps must be a positive integer"):
             MujocoEnv.make("Hopper-v5", max_episode_steps=bad)
+
+
+def test_the_gymnasium_vector_env_is_the_native_envs_with_same_step_autoreset():
+    """``make_vec``: Gymnasium's vector API over the same envs, seeds ``seed + i``: the observations,
+    rewards, flags and ``info`` numbers of ``MujocoEnvs`` stepped alike, and ``final_obs`` exactly where
+    an episode ended."""
+    from gymnasium.vector import AutoresetMode
+
+    from sottac_jax.envs.mujoco.vector import make_vec
+
+    vec = make_vec("Hopper-v5", num_envs=3, num_threads=1, max_episode_steps=30)
+    ref = MujocoEnv.make("Hopper-v5", max_episode_steps=30).envs(3)
+    try:
+        assert vec.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        assert vec.observation_space.shape == (3, 11) and vec.action_space.shape == (3, 3)
+        obs, _ = vec.reset(seed=7)
+        np.testing.assert_array_equal(obs, ref.reset([7, 8, 9]))
+        rng, ended = np.random.default_rng(0), 0
+        for _ in range(80):
+            action = rng.uniform(-1, 1, (3, 3))
+            obs, reward, terminated, truncated, info = vec.step(action)
+            r_obs, r_reward, r_term, r_trunc, r_final, r_info, _ = ref.step(action)
+            np.testing.assert_array_equal(obs, r_obs)
+            np.testing.assert_array_equal(reward, r_reward)
+            np.testing.assert_array_equal(terminated, r_term)
+            np.testing.assert_array_equal(truncated, r_trunc)
+            np.testing.assert_array_equal(info["x_velocity"], r_info["x_velocity"])
+            done = terminated | truncated
+            assert bool(done.any()) == ("_final_obs" in info)
+            if done.any():
+                ended += int(done.sum())
+                np.testing.assert_array_equal(info["_final_obs"], done)
+                for i in np.flatnonzero(done):
+                    np.testing.assert_array_equal(info["final_obs"][i], r_final[i])
+        assert ended > 3 and vec.observation_space.contains(obs)
+    finally:
+        vec.close()
+        ref.close()
