@@ -402,7 +402,7 @@ def test_a_run_with_normalized_observations_resumes_bit_for_bit(normalized_refer
     _assert_same_run(run, normalized_reference)
 
 
-@pytest.mark.parametrize("env", ["reacher", "Hopper-v5"])
+@pytest.mark.parametrize("env", ["reacher", pytest.param("Hopper-v5", marks=pytest.mark.slow)])
 def test_a_native_physics_run_resumes_and_extends_bit_for_bit(env, tmp_path):
     """Reacher (brax's) and Hopper-v5 (Gymnasium's, its integration state and warm start) on native
     MuJoCo physics: a checkpoint holds every lane's envs exactly (mid-episode: 32-step rollouts of 50-step

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import pytest
-
 import json
 import os
 import subprocess
 import sys
 
+import pytest
+
 import tiny
+
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 
 # Runs in a fresh process on two CPU devices: a lane program over both, compiled
 # through ``LoweredLanes.compile``; prints how many XLA compiles and cache hits
@@ -20,7 +22,6 @@ import json, sys
 import sottac_jax, jax, jax.numpy as jnp, numpy as np
 from sottac_jax.training.lanes import LaneMesh
 
-pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 
 cache = sys.argv[1]
 if cache != "off":

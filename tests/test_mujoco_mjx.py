@@ -151,6 +151,7 @@ def test_unsupported_tasks_raise_naming_the_loadable():
         assert all(e in str(err.value) for e in loadable)
 
 
+@pytest.mark.slow  # compiles MJX (~40 s): the default suite keeps make and the refusals
 def test_reset_and_step_states_have_one_type(pendulum):
     """The scan carry keeps its type: ``reset`` and ``step`` give the same tree, shapes and dtypes."""
     env, *_, last, _, _ = pendulum
@@ -161,6 +162,7 @@ def test_reset_and_step_states_have_one_type(pendulum):
     assert obs.shape == (env.obs_dim,) and obs.dtype == jnp.float32
 
 
+@pytest.mark.slow  # compiles MJX (~40 s): the default suite keeps make and the refusals
 def test_steps_as_the_native_env(pendulum):
     """Env 0 from the native env's reset state, step for step through its first episode (5 steps),
     actions beyond the box among them: observation, reward, termination, truncation."""
@@ -173,6 +175,7 @@ def test_steps_as_the_native_env(pendulum):
     assert abs(outs.final_obs[2, 0, 1]) > 0.05  # the pushes beyond the box moved the pole
 
 
+@pytest.mark.slow  # compiles MJX (~40 s): the default suite keeps make and the refusals
 def test_auto_reset_and_time_limit(pendulum):
     env, _, outs, ep_steps, _, reset_obs, _ = pendulum
     assert outs.obs.dtype == outs.final_obs.dtype == outs.reward.dtype == np.float32

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
 import re
 import shlex
 from pathlib import Path
@@ -11,6 +9,7 @@ from pathlib import Path
 import jax
 import jax.flatten_util
 import numpy as np
+import pytest
 
 pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 

@@ -17,6 +17,8 @@ from experiments import sweep as sweep_cli
 from sottac_jax.defaults import default_config
 from sottac_jax.runs.run import run_experiment, run_sweep
 
+pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
+
 TINY = dict(tiny.TINY, total_steps=3 * tiny.CHUNK_STEPS)  # three chunks (the programs are tiny.py's)
 
 
@@ -195,7 +197,6 @@ import sottac_jax, jax
 from sottac_jax.defaults import default_config
 from sottac_jax.runs.run import run_sweep
 
-pytestmark = pytest.mark.run  # run-level: a training run, a command or a compiled rollout (README: test tiers)
 devices, env, seeds, grid, kw = json.loads(sys.argv[2])
 assert jax.device_count() == devices, jax.devices()
 kw["critic_hidden"] = tuple(kw["critic_hidden"])
