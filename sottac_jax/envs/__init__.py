@@ -187,7 +187,7 @@ def parse_options(text: str) -> dict:
     out, depth, start = {}, 0, 0
     parts = []
     for i, ch in enumerate(text):
-        depth += ch in "([" and 1 or ch in ")]" and -1 or 0
+        depth += (ch in "([") - (ch in ")]")  # a comma inside a tuple does not end a pair
         if ch == "," and depth == 0:
             parts.append(text[start:i])
             start = i + 1
