@@ -36,7 +36,7 @@ from sottac_jax.envs.base import ActionSpace
 from sottac_jax.envs.host_vector import StepResult, usable_cores
 from sottac_jax.envs.mujoco import TASKS
 from sottac_jax.envs.mujoco.batch import MjBatch
-from sottac_jax.envs.mujoco.task import check_options, file_hash, load_model, make_task, model_path
+from sottac_jax.envs.mujoco.task import check_options, load_model, make_task
 
 STATE_COMPONENTS = ("qpos", "qvel", "ctrl")  # task fields read from the state rows (exact) rather than outputs
 
@@ -97,12 +97,6 @@ class MujocoEnv:
     @property
     def task(self):
         return _task_and_model(self.env_id, self.options)[0]
-
-    @property
-    def model_file(self):
-        """The model file and its hash (``sha256:...``), for run records."""
-        path = model_path(self.task.xml_file)
-        return str(path), file_hash(path)
 
     def envs(self, num_envs: int, nthread: int = 1) -> "MujocoEnvs":
         """``num_envs`` batched envs (float64, Gymnasium's ``info``), stepped on ``nthread`` threads."""
