@@ -34,15 +34,22 @@ warnings.filterwarnings(
 )
 
 
-def import_brax():
-    """``brax.envs``, imported without the lines of ``_NOISE`` (everything else is printed)."""
+def quiet_import(module: str):
+    """``importlib.import_module(module)`` without the lines of ``_NOISE`` it prints (everything else is printed)."""
+    import importlib
+
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        from brax import envs as brax_envs
+        imported = importlib.import_module(module)
     for line in buf.getvalue().splitlines():
         if not line.startswith(_NOISE):
             print(line)
-    return brax_envs
+    return imported
+
+
+def import_brax():
+    """``brax.envs``, imported without the lines of ``_NOISE``."""
+    return quiet_import("brax.envs")
 
 
 def _brax_names() -> list[str]:

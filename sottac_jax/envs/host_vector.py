@@ -148,6 +148,14 @@ class ReportsSteps(Protocol):
     def step_info(self) -> dict[str, np.ndarray]: ...
 
 
+def end_eval_step(alive: np.ndarray, reward, terminated, truncated) -> tuple[np.ndarray, np.ndarray]:
+    """A batched evaluation step of envs that do not reset: ``(reward, done)`` with reward 0 for the
+    envs whose episode had ended before it; ``alive [E]`` is updated in place."""
+    reward = np.where(alive, reward, 0.0)
+    alive &= ~(np.asarray(terminated) | np.asarray(truncated))
+    return reward, ~alive.copy()
+
+
 class StepResult(NamedTuple):
     """One step of ``E`` envs: ``obs [E, obs_dim]`` is where the next action is
     taken (a new episode's first observation after an end), ``final_obs`` is

@@ -30,7 +30,7 @@ import numpy as np
 
 from sottac_jax.envs import native_physics, tasks
 from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace
-from sottac_jax.envs.host_vector import StepResult, usable_cores
+from sottac_jax.envs.host_vector import StepResult, end_eval_step, usable_cores
 from sottac_jax.envs.native_physics import NativePhysics
 
 
@@ -130,9 +130,7 @@ class NativeVectorEnv:
     def eval_step(self, actions):
         """Step the evaluation envs; ``(obs, reward, done)``, reward 0 for the envs whose episode had ended."""
         obs, reward, terminated, truncated, _ = self._eval.step(actions, auto_reset=False)
-        reward = np.where(self._eval_alive, reward, 0.0)
-        self._eval_alive &= ~(terminated | truncated)
-        return obs, reward, ~self._eval_alive.copy()
+        return (obs, *end_eval_step(self._eval_alive, reward, terminated, truncated))
 
     @property
     def eval_fields(self) -> dict[str, np.ndarray]:

@@ -71,14 +71,15 @@ def _greedy(spec: LearnerSpec, saved, lane: int):
 def episode_frames(saved, lane: int, max_steps: int | None = None) -> list[np.ndarray]:
     """The frames of one greedy episode of lane ``lane`` of a loaded checkpoint."""
     config = saved.config
-    env = spec_of(config).make()
+    env_spec = spec_of(config)
+    env = env_spec.make()
     spec = LearnerSpec.from_config(config, env)
     act = _greedy(spec, saved, lane)
     steps = max_steps or env.max_episode_steps
     seed = int(config.seeds[lane % len(config.seeds)])
-    renderer = envs.FAMILIES[spec_of(config).family].load("renderer")
+    renderer = envs.FAMILIES[env_spec.family].load("renderer")
     if renderer is None:
-        raise VideoError(f"{config.env} cannot be rendered: its family ({spec_of(config).family}) has no renderer here")
+        raise VideoError(f"{config.env} cannot be rendered: its family ({env_spec.family}) has no renderer here")
     return renderer(env, act, seed, steps)
 
 

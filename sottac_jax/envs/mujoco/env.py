@@ -33,7 +33,7 @@ import functools
 import numpy as np
 
 from sottac_jax.envs.base import ActionSpace
-from sottac_jax.envs.host_vector import StepResult, usable_cores
+from sottac_jax.envs.host_vector import StepResult, end_eval_step, usable_cores
 from sottac_jax.envs.mujoco import TASKS
 from sottac_jax.envs.mujoco.batch import MjBatch
 from sottac_jax.envs.mujoco.task import check_options, load_model, make_task
@@ -275,11 +275,6 @@ class MujocoVectorEnv:
         (``diverged``), then Gymnasium's ``info`` numbers (``task.metric_names``)."""
         return self._info
 
-    @property
-    def diverged(self) -> int:
-        """Training simulations MuJoCo reset because their state went bad."""
-        return self._train.diverged
-
     def _clip(self, actions) -> np.ndarray:
         return np.clip(np.asarray(actions, np.float32), self._low, self._high)
 
@@ -304,9 +299,7 @@ class MujocoVectorEnv:
     def eval_step(self, actions):
         """Step the evaluation envs; ``(obs, reward, done)``, reward 0 for the envs whose episode had ended."""
         obs, reward, terminated, truncated, _, _, _ = self._eval.step(self._clip(actions), auto_reset=False)
-        reward = np.where(self._eval_alive, reward, 0.0)
-        self._eval_alive &= ~(terminated | truncated)
-        return obs.astype(np.float32), reward, ~self._eval_alive.copy()
+        return (obs.astype(np.float32), *end_eval_step(self._eval_alive, reward, terminated, truncated))
 
     def get_state(self) -> np.ndarray:
         return self._train.get_state()

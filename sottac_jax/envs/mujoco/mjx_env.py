@@ -49,18 +49,9 @@ MJ_MAXVAL = 1e10  # mjMAXVAL: MuJoCo resets a simulation with a qpos, qvel or qa
 
 def _mjx():
     """``mujoco.mjx``, imported without its notice that the optional Warp backend is not installed."""
-    import contextlib
-    import io
+    from sottac_jax.envs.brax_env import quiet_import
 
-    from sottac_jax.envs.brax_env import _NOISE
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        from mujoco import mjx
-    for line in buf.getvalue().splitlines():
-        if not line.startswith(_NOISE):
-            print(line)
-    return mjx
+    return quiet_import("mujoco.mjx")
 
 
 def _default_model(env_id: str):

@@ -153,7 +153,7 @@ def first_accepted(xp, candidates, accepted):
     return xp.take_along_axis(candidates, index[..., None, None], axis=-2)[..., 0, :]
 
 
-def check_range(name: str, value, lower_inclusive: bool = True) -> tuple[float, float]:
+def check_range(name: str, value) -> tuple[float, float]:
     """A ``(low, high)`` option as floats, ``ValueError`` unless ``low < high`` (infinities allowed)."""
     try:
         low, high = (float(v) for v in value)
