@@ -81,6 +81,21 @@ def case(request):
     return _trajectories(*request.param)
 
 
+@pytest.mark.parametrize("env_id", sorted(native_physics.NATIVE_ENVS))
+def test_model_is_braxs_fused_model(env_id):
+    """MuJoCo's ``fusestatic`` (native physics' model, sensors aside) gives brax's
+    ``mjcf.load_mjmodel`` fusion exactly: every body, geom, joint, dof, actuator and site array."""
+    from brax.io import mjcf
+
+    ours, ref = native_physics.model_with_sensors(env_id), mjcf.load_mjmodel(tasks.model_path(env_id))
+    prefixes = ("body_", "geom_", "jnt_", "dof_", "actuator_", "site_", "qpos0", "qpos_spring")
+    names = [n for n in dir(ref) if n.startswith(prefixes) and isinstance(getattr(ref, n), np.ndarray)]
+    assert "body_mass" in names and "geom_pos" in names
+    for name in names:
+        np.testing.assert_array_equal(getattr(ours, name), getattr(ref, name), err_msg=f"{env_id} {name}")
+    assert [ours.body(i).name for i in range(ours.nbody)] == [ref.body(i).name for i in range(ref.nbody)]
+
+
 def test_model_has_the_mjx_models_options(case):
     assert native_physics.option_mismatches(case["model"], case["env"].sys) == []
     if case["env_id"] == "humanoid":  # brax sets these on sys, not on sys.mj_model: copying them is the point

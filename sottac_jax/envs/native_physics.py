@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 from typing import Any
-from xml.etree import ElementTree
 
 import mujoco
 import mujoco.rollout
@@ -85,16 +84,16 @@ def _options(brax_sys) -> dict:
 
 def model_with_sensors(env_id: str) -> mujoco.MjModel:
     """brax's model of ``env_id`` with the sensors that give ``FIELDS`` appended: the MJCF of brax's env,
-    its bodies fused as ``brax.io.mjcf.load_mjmodel`` fuses them (through ``MjSpec``), with the solver
+    its jointless bodies fused into their parents by MuJoCo's own compiler (``fusestatic``, which gives
+    ``brax.io.mjcf.load_mjmodel``'s model array for array: ``test_native_physics``), with the solver
     options brax's mjx env sets (``tasks.set_mjx_options``; ``option_mismatches`` checks them against
     brax's own system). Built without JAX: under several processes brax's MJX system lives on the
     first process's device, which the others cannot read."""
-    from brax.io import mjcf
-
-    elem = ElementTree.fromstring(tasks.model_path(env_id).read_text())
-    mjcf._fuse_bodies(elem)
-    spec = mujoco.MjSpec.from_string(ElementTree.tostring(elem, encoding="unicode"))
-    bodies = [b.name for b in spec.bodies]
+    spec = mujoco.MjSpec.from_file(str(tasks.model_path(env_id)))
+    spec.compiler.fusestatic = True
+    fused = spec.compile()
+    # A sensor on a body keeps MuJoCo from fusing it, so the sensors go only on the bodies that survive.
+    bodies = [fused.body(i).name for i in range(fused.nbody)]
     for field, sensors in _BODY_SENSORS.items():
         for body in bodies:
             for k, (kind, frame) in enumerate(sensors):
@@ -108,8 +107,8 @@ def model_with_sensors(env_id: str) -> mujoco.MjModel:
     mj = spec.compile()
     base, task = tasks.load_model(env_id)
     if (mj.nbody, mj.nq, mj.nv, mj.nu, mj.ngeom) != (base.nbody, base.nq, base.nv, base.nu, base.ngeom):
-        raise RuntimeError(f"rebuilding brax's {env_id} model gave a different model (bodies, dofs, actuators or "
-                           "geoms differ from brax.io.mjcf.load_mjmodel's): brax's MJCF loading changed")
+        raise RuntimeError(f"MuJoCo's fusestatic gave another model of {env_id} than brax.io.mjcf.load_mjmodel "
+                           "(bodies, dofs, actuators or geoms differ): brax's MJCF loading changed")
     return tasks.set_mjx_options(mj, task)
 
 
