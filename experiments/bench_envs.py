@@ -80,6 +80,8 @@ import sys
 import tempfile
 import time
 
+from experiments import bench_pages
+
 DEFAULT_TASKS = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 WARMUP_CALLS = 20  # untimed vector steps after the first reset (every executor)
@@ -812,21 +814,12 @@ def print_task(env_id: str, record: dict, num_envs: list[int], threads: int) -> 
         print(f"  note: {note}")
 
 
-PAGE_MARK = "<!-- generated: python -m experiments.bench_envs --page {page} --record {record} -->"
-PAGE_END = "<!-- end generated -->"
-
-
 def page_markdown(record: dict, record_path: str) -> str:
     """The speed page's tables of a record: per task, env-steps/s of each executor at each env count
     (median of the repeats, wall clock), then the ratios the targets are stated in."""
-    machine = record.get("machine", {})
-    load = record.get("machine", {}).get("load_average_end")
-    lines = [f"`{' '.join(record['command'])}` on {machine.get('cpu', '?')}, {machine.get('cpu_count', '?')} cores, "
-             f"{record['date']} (code {str(machine.get('git_commit', '?'))[:7]}); {record['threads']} threads for the "
-             f"native path, EnvPool and the floor; median of {record['repeats']} repeats of "
-             f"{record['steps']:,} env steps with uniformly random actions and auto-reset"
-             + (f"; load average at the end {load[0]:.1f}" if load else "") + ". Record: "
-             f"[{pathlib.Path(record_path).name}]({pathlib.Path(record_path).relative_to('docs/results')})."]
+    lines = [bench_pages.headline(record, record_path, f"{record['threads']} threads for the native path, EnvPool "
+                                  f"and the floor; median of {record['repeats']} repeats of {record['steps']:,} env "
+                                  "steps with uniformly random actions and auto-reset")]
     if record.get("note"):
         lines.append(f"Note: {record['note']}.")
     for env_id, task in record["tasks"].items():
@@ -847,22 +840,6 @@ def page_markdown(record: dict, record_path: str) -> str:
             if any(c != "–" for c in cells):
                 lines.append(f"| *{name}* | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def write_page(page: str, record_path: str) -> None:
-    """Replace ``page``'s generated block (its marker names this command) with the record's tables."""
-    path = pathlib.Path(page)
-    text = path.read_text()
-    mark = PAGE_MARK.format(page=page, record=record_path)
-    if mark not in text:
-        raise SystemExit(f"{page} has no line {mark!r}: add it (and {PAGE_END!r} after it) where the tables go")
-    head, rest = text.split(mark, 1)
-    if PAGE_END not in rest:
-        raise SystemExit(f"{page}: no {PAGE_END!r} after the generated marker")
-    tail = rest.split(PAGE_END, 1)[1]
-    record = json.loads(pathlib.Path(record_path).read_text())
-    path.write_text(head + mark + "\n" + page_markdown(record, record_path) + "\n" + PAGE_END + tail)
-    print(f"wrote {page}")
 
 
 def print_profile(env_id: str, entry: dict, num_envs: int, threads: int) -> None:
@@ -929,7 +906,7 @@ def main(argv=None) -> int:
     if args.worker:
         return worker(json.loads(args.worker))
     if args.page:
-        write_page(args.page, args.record)
+        bench_pages.write_page("bench_envs", args.page, args.record, page_markdown)
         return 0
 
     from sottac_jax.envs.mujoco import TASKS
@@ -996,11 +973,8 @@ def main(argv=None) -> int:
                 print_profile(env_id, entry, args.profile_envs, n_threads)
     scratch.cleanup()
     record["seconds"] = time.perf_counter() - started
-    record["machine"]["load_average_end"] = os.getloadavg()
     record["parent_peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=1) + "\n")
+    out = bench_pages.write_record(record, args.out)
     print(f"\n{record['seconds']:.0f} s in all; record written to {out}")
     return 0
 
