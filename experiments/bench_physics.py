@@ -1,4 +1,4 @@
-"""Native MuJoCo (``sottac_jax.envs.native_physics``) against MJX: the physics alone, or the whole trainer.
+"""Native MuJoCo (``sottac_jax.envs.mujoco.brax_tasks.physics``) against MJX: the physics alone, or the whole trainer.
 
     python -m experiments.bench_physics                         # humanoid and reacher, 64 envs
     python -m experiments.bench_physics --env humanoid --envs 256 --repeats 5
@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from sottac_jax.envs import native_physics, tasks
+from sottac_jax.envs.mujoco.brax_tasks import model as brax_model, physics as native_physics
 
 
 def _inputs(model, num_envs: int, steps: int, seed: int):
@@ -89,7 +89,7 @@ def bench_env(env_id: str, num_envs: int, steps: int, repeats: int, threads: lis
     env = native_physics.brax_env(env_id)
     frame_skip = int(env._n_frames)
     models = {"": native_physics.model_with_sensors(env_id),
-              " no sensors": tasks.load_model(env_id)[0]}
+              " no sensors": brax_model.load_model(env_id)[0]}
     qpos, qvel, ctrl = _inputs(models[""], num_envs, steps, seed=0)
     init, step, compile_s = mjx_program(env, qpos, qvel, ctrl)
     physics = {f"native nthread={n}{label}": native_physics.NativePhysics(model, frame_skip, num_envs, nthread=n)

@@ -65,7 +65,7 @@ def _inputs(name: str) -> dict:
     """The rollout's keys, actions and step counts, and the adapter and task (built, not compiled)."""
     import jax
 
-    from sottac_jax.envs import tasks
+    from sottac_jax.envs.mujoco.brax_tasks import model as brax_model
     from sottac_jax.envs.brax_env import BraxEnv
 
     case = CASES[name]
@@ -75,7 +75,7 @@ def _inputs(name: str) -> dict:
     actions = jax.random.uniform(jax.random.PRNGKey(8), (N_ENVS, case["horizon"], dim), minval=-1.0, maxval=1.0)
     length = case["episode_length"]
     steps0 = np.array([0 if s is None else length - s for s in STEPS_BEFORE_LIMIT])
-    _, task = tasks.load_model(name)
+    _, task = brax_model.load_model(name)
     steps = steps0[:, None] + np.arange(1, case["horizon"] + 1)  # [N, T]: of each step, in its episode
     return dict(name=name, adapter=adapter, task=task, keys=np.asarray(keys), actions=np.asarray(actions),
                 steps0=steps0, steps=steps, **case)

@@ -1,4 +1,4 @@
-"""Native MuJoCo envs (``sottac_jax.envs.native_env``): the registry's choice of physics, the envs' own
+"""Native MuJoCo envs (``sottac_jax.envs.mujoco.brax_tasks.env``): the registry's choice of physics, the envs' own
 contract (same-step resets, seeds per env, exact saved state, evaluation episodes), and the episodes of a
 fixed policy against brax's MJX env, compared statistically.
 
@@ -19,7 +19,7 @@ from scipy import stats
 
 from sottac_jax import envs
 from sottac_jax.envs.brax_env import BraxEnv
-from sottac_jax.envs.native_env import NativeEnv
+from sottac_jax.envs.mujoco.brax_tasks.env import NativeEnv
 
 LENGTH = {"reacher": 50, "humanoid": 1000}
 

@@ -1,4 +1,4 @@
-"""Native MuJoCo physics (``sottac_jax.envs.native_physics``) against brax's MJX pipeline, and its own exactness.
+"""Native MuJoCo physics (``sottac_jax.envs.mujoco.brax_tasks.physics``) against brax's MJX pipeline, and its own exactness.
 
 From the same state and controls, the native (C, float64) and MJX (XLA,
 float32) trajectories of brax's ``reacher`` and ``humanoid`` agree for the
@@ -29,7 +29,7 @@ import pytest
 
 import brax_rollouts
 from brax_rollouts import N_ENVS, XDIST_GROUP
-from sottac_jax.envs import native_physics, tasks
+from sottac_jax.envs.mujoco.brax_tasks import model as brax_model, physics as native_physics
 
 N_STEPS = 10
 pytestmark = [pytest.mark.run, pytest.mark.xdist_group(XDIST_GROUP)]  # with test_tasks: one worker compiles the live rollouts (slow)
@@ -87,7 +87,7 @@ def test_model_is_braxs_fused_model(env_id):
     ``mjcf.load_mjmodel`` fusion exactly: every body, geom, joint, dof, actuator and site array."""
     from brax.io import mjcf
 
-    ours, ref = native_physics.model_with_sensors(env_id), mjcf.load_mjmodel(tasks.model_path(env_id))
+    ours, ref = native_physics.model_with_sensors(env_id), mjcf.load_mjmodel(brax_model.model_path(env_id))
     prefixes = ("body_", "geom_", "jnt_", "dof_", "actuator_", "site_", "qpos0", "qpos_spring")
     names = [n for n in dir(ref) if n.startswith(prefixes) and isinstance(getattr(ref, n), np.ndarray)]
     assert "body_mass" in names and "geom_pos" in names
@@ -127,7 +127,7 @@ def test_native_is_mujocos_own_stepping(case):
 
 def test_sensors_change_nothing_in_the_dynamics(case):
     """The model with the fields' sensors steps bit for bit as brax's model without them."""
-    plain = tasks.load_model(case["env_id"])[0]  # brax's model and options, no sensors
+    plain = brax_model.load_model(case["env_id"])[0]  # brax's model and options, no sensors
     assert plain.nsensordata == 0 and case["model"].nsensordata > 0
     with native_physics.NativePhysics(plain, int(case["env"]._n_frames), N_ENVS, nthread=2) as phys:
         phys.reset(case["qpos"], case["qvel"])

@@ -1,4 +1,4 @@
-"""brax's tasks written once (``sottac_jax.envs.tasks``) against brax's own env, on the same physics state.
+"""brax's tasks written once (``sottac_jax.envs.mujoco.brax_tasks``) against brax's own env, on the same physics state.
 
 brax's ``reacher`` and ``humanoid`` (mjx backend, under the ``EpisodeWrapper``
 this project uses) are reset from a few keys and stepped with random actions
@@ -25,7 +25,8 @@ pytest.importorskip("mujoco.mjx")
 
 import brax_rollouts  # noqa: E402
 from brax_rollouts import CASES, N_ENVS, XDIST_GROUP  # noqa: E402
-from sottac_jax.envs import tasks  # noqa: E402
+from sottac_jax.envs.mujoco import brax_tasks  # noqa: E402
+from sottac_jax.envs.mujoco.brax_tasks import model as brax_model  # noqa: E402
 
 RTOL, ATOL = 2e-5, 2e-5
 pytestmark = pytest.mark.xdist_group(XDIST_GROUP)  # with test_native_physics: one worker compiles the live rollouts (slow)
@@ -60,12 +61,12 @@ def _recompute(xp, task, d, actions, steps, episode_length):
     reward, metrics = task.reward(xp, before, after, actions)
     terminated = task.terminated(xp, after)
     return dict(obs=task.observation(xp, d), reward=reward, metrics=metrics, terminated=terminated,
-                truncated=tasks.truncated(xp, steps, terminated, episode_length))
+                truncated=brax_model.truncated(xp, steps, terminated, episode_length))
 
 
 def _both(task, run):
     """``{"numpy": ..., "jax": ...}`` recomputations of ``run``'s trajectory by ``task``."""
-    d = tasks.fields(task, run["states"].pipeline_state)
+    d = brax_model.fields(task, run["states"].pipeline_state)
     steps = jnp.asarray(run["steps"])
     length = run["episode_length"]
     as_np = jax.tree.map(np.asarray, (d, run["actions"], steps))
@@ -132,7 +133,7 @@ def test_tasks_check_can_fail(brax_run, mistake):
         wrong = dataclasses.replace(task, ctrl_cost_weight=0.0)
         expect = "reward"
     else:
-        noise = "reset_noise_scale" if isinstance(task, tasks.Humanoid) else "qpos_noise"
+        noise = "reset_noise_scale" if isinstance(task, brax_tasks.Humanoid) else "qpos_noise"
         wrong = dataclasses.replace(task, **{noise: 2 * getattr(task, noise)})
         expect = "reset qpos"
     found = _mismatches(wrong, brax_run)
@@ -141,7 +142,7 @@ def test_tasks_check_can_fail(brax_run, mistake):
 
 def test_model_has_brax_options(brax_run):
     """``load_model`` gives the MuJoCo model brax's mjx env steps (solver options, timestep)."""
-    model, task = tasks.load_model(brax_run["name"])
+    model, task = brax_model.load_model(brax_run["name"])
     sys = brax_run["adapter"].env.unwrapped.sys
     compared = []
     for option in dataclasses.fields(sys.opt):
@@ -170,7 +171,7 @@ def test_tasks_on_mujoco_c_data(brax_run):
     ``mj_forward`` after the step (kinematics and ``cvel`` of the new ``qpos``/``qvel``) would not."""
     import mujoco
 
-    run, (model, task) = brax_run, tasks.load_model(brax_run["name"])
+    run, (model, task) = brax_run, brax_model.load_model(brax_run["name"])
     states, pipeline = brax_run["states"], brax_run["states"].pipeline_state
     datas = [mujoco.MjData(model) for _ in range(N_ENVS)]
     for b, d in enumerate(datas):

@@ -21,11 +21,12 @@ import dataclasses
 
 import jax
 
-from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
+from sottac_jax.envs.base import ActionSpace, EnvSpec, EnvStep, JaxEnv, unknown_id_hint
 from sottac_jax.envs.families import FAMILIES, Family
 from sottac_jax.envs.gymnax_env import GymnaxEnv
 from sottac_jax.envs.mujoco import MJX_UNSUPPORTED
 from sottac_jax.envs.mujoco import TASKS as MUJOCO_TASKS
+from sottac_jax.envs.mujoco.brax_tasks import NATIVE_ENVS
 
 # Which physics steps a MuJoCo env: auto (native on a CPU-only machine, mjx where JAX has an accelerator),
 # native (MuJoCo's C engine on the host, where the task is ported: NATIVE_ENVS) or mjx (brax's MJX in the scan).

@@ -26,7 +26,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from sottac_jax.envs.tasks import TASKS as BRAX_TASKS
 
 
 class EnvStep(NamedTuple):
@@ -98,7 +97,7 @@ class EnvSpec:
     shared thread pool (measured: a Humanoid sweep on two CPU devices hung at
     its first chunk), so a run of it takes one CPU device (``LaneMesh.for_lanes``).
     ``native`` builds the same task on native MuJoCo physics, stepped on the
-    host (``sottac_jax.envs.native_env``), where it is ported; ``physics`` is
+    host (``sottac_jax.envs.mujoco.brax_tasks.env``), where it is ported; ``physics`` is
     which physics ``make`` builds (``None``: the env has no choice of physics).
     ``family`` names its row of the family table (``sottac_jax.envs.families``).
     """
@@ -115,15 +114,6 @@ class EnvSpec:
     q_baseline_reason: str = "rewards of unknown sign: Q̂ shifted so the batch minimum is 0"
     native: Callable[[], Any] | None = None
     physics: str | None = None
-
-
-# brax envs whose task sottac_jax.envs.tasks ports and native MuJoCo physics steps (sottac_jax.envs.native_env):
-# the tasks' own registry, read here without importing brax.
-NATIVE_ENVS = tuple(BRAX_TASKS)
-
-def native_ids() -> list[str]:
-    """The brax envs native physics steps (the ``native`` family's ids)."""
-    return list(NATIVE_ENVS)
 
 
 class RenderError(RuntimeError):

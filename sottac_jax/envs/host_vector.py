@@ -156,6 +156,47 @@ def end_eval_step(alive: np.ndarray, reward, terminated, truncated) -> tuple[np.
     return reward, ~alive.copy()
 
 
+def state_reader(state, shape: tuple[int, int]):
+    """``take(words)``: the next ``words`` columns of ``state`` (a saved ``[B, W]`` uint32 state, checked
+    to be ``shape``) in turn, each contiguous; ``ValueError`` saying both shapes otherwise."""
+    state = np.ascontiguousarray(state, np.uint32)
+    if state.shape != tuple(shape):
+        raise ValueError(f"state must have shape {tuple(shape)}, got {state.shape}")
+    at = 0
+
+    def take(words: int) -> np.ndarray:
+        nonlocal at
+        out = np.ascontiguousarray(state[:, at:at + words])
+        at += words
+        return out
+
+    return take
+
+
+class TrainAndEvalEnvs:
+    """A host vector env over two batches of one env in this process: ``_train`` (the training envs,
+    whose state is saved) and ``_eval`` (the evaluation envs, built by ``eval_reset``, or ``None``)."""
+
+    _train: Any
+    _eval: Any = None
+
+    def get_state(self) -> np.ndarray:
+        """``[num_envs, W]`` uint32: every training env's whole state (``set_state`` restores it)."""
+        return self._train.get_state()
+
+    def set_state(self, state) -> None:
+        self._train.set_state(state)
+
+    def close_eval(self):
+        if self._eval is not None:
+            self._eval.close()
+            self._eval = None
+
+    def close(self):
+        self._train.close()
+        self.close_eval()
+
+
 class StepResult(NamedTuple):
     """One step of ``E`` envs: ``obs [E, obs_dim]`` is where the next action is
     taken (a new episode's first observation after an end), ``final_obs`` is

@@ -4,6 +4,9 @@
 (``hopper``, ``ant``, ...; ``sottac_jax.envs.mujoco.task`` says what a task
 is); everything else — the ids ``--env`` accepts, the tests parametrised over
 the tasks — is derived from it. ``MujocoEnv`` (``env``) steps them.
+
+The paper's two brax tasks (``reacher``, ``humanoid``), on brax's own models, are the
+``brax_tasks`` subpackage, with their native physics and envs.
 """
 
 from __future__ import annotations

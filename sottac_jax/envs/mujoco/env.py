@@ -33,7 +33,8 @@ import functools
 import numpy as np
 
 from sottac_jax.envs.base import ActionSpace
-from sottac_jax.envs.host_vector import StepResult, end_eval_step, usable_cores
+from sottac_jax.envs.host_vector import (StepResult, TrainAndEvalEnvs, end_eval_step, state_reader,
+                                         usable_cores)
 from sottac_jax.envs.mujoco import TASKS
 from sottac_jax.envs.mujoco.batch import MjBatch
 from sottac_jax.envs.mujoco.task import check_options, load_model, make_task
@@ -226,17 +227,7 @@ class MujocoEnvs:
 
     def set_state(self, state) -> None:
         """Continue from ``get_state``'s ``state``: the next step is bit for bit the saved run's."""
-        state = np.ascontiguousarray(state, np.uint32)
-        if state.shape != (self.num_envs, self.state_width()):
-            raise ValueError(f"state must have shape {(self.num_envs, self.state_width())}, got {state.shape}")
-        at = 0
-
-        def take(words: int) -> np.ndarray:
-            nonlocal at
-            out = np.ascontiguousarray(state[:, at:at + words])
-            at += words
-            return out
-
+        take = state_reader(state, (self.num_envs, self.state_width()))
         self.physics.state[:] = take(2 * self.physics.nstate).view(np.float64)
         shapes = self._field_shapes()
         self.fields = {n: take(2 * int(np.prod(shapes[n]))).view(np.float64).reshape((-1,) + shapes[n])
@@ -249,7 +240,7 @@ class MujocoEnvs:
         self.physics.close()
 
 
-class MujocoVectorEnv:
+class MujocoVectorEnv(TrainAndEvalEnvs):
     """The training envs and fresh evaluation envs of a ``MujocoEnv`` (the ``HostVectorEnv`` interface).
 
     Actions are clipped to the action box (the policy's samples are not
@@ -301,20 +292,6 @@ class MujocoVectorEnv:
         obs, reward, terminated, truncated, _, _, _ = self._eval.step(self._clip(actions), auto_reset=False)
         return (obs.astype(np.float32), *end_eval_step(self._eval_alive, reward, terminated, truncated))
 
-    def get_state(self) -> np.ndarray:
-        return self._train.get_state()
-
-    def set_state(self, state) -> None:
-        self._train.set_state(state)
-
-    def close_eval(self):
-        if self._eval is not None:
-            self._eval.close()
-            self._eval = None
-
-    def close(self):
-        self._train.close()
-        self.close_eval()
 
 
 def render_episode(env: MujocoEnv, act, seed: int, max_steps: int) -> list[np.ndarray]:

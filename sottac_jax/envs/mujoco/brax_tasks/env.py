@@ -5,7 +5,7 @@ build its policy and critic); ``NativeEnv.vector_env(B)`` builds a
 ``NativeVectorEnv``: ``B`` envs whose physics is ``NativePhysics`` (brax's
 model, solver options and frame skip, stepped by ``mujoco.rollout`` in C
 threads with the GIL released) and whose task — observation, reward,
-termination, truncation, reset noise — is ``sottac_jax.envs.tasks``'s, the one
+termination, truncation, reset noise — is ``sottac_jax.envs.mujoco.brax_tasks``'s, the one
 definition the MJX env is tested against, computed with numpy for all ``B``
 envs at once. The host collector drives it as it drives gymnasium's envs
 (``sottac_jax.training.collectors.HostCollector``): same-step resets, the true
@@ -28,10 +28,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from sottac_jax.envs import native_physics, tasks
-from sottac_jax.envs.base import NATIVE_ENVS, ActionSpace
-from sottac_jax.envs.host_vector import StepResult, end_eval_step, usable_cores
-from sottac_jax.envs.native_physics import NativePhysics
+from sottac_jax.envs.mujoco.brax_tasks import NATIVE_ENVS, TASKS, model as brax_model, physics as native_physics
+from sottac_jax.envs.base import ActionSpace
+from sottac_jax.envs.host_vector import (StepResult, TrainAndEvalEnvs, end_eval_step, state_reader,
+                                         usable_cores)
+from sottac_jax.envs.mujoco.brax_tasks.physics import NativePhysics
 
 
 @functools.lru_cache(maxsize=None)
@@ -41,7 +42,7 @@ def _model_and_frames(env_id: str):
 
 
 def _task(env_id: str, model):
-    return tasks.TASKS[env_id].from_model(model)
+    return TASKS[env_id].from_model(model)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +88,7 @@ class NativeEnv:
         return NativeVectorEnv(self, num_envs, usable_cores() if num_workers is None else num_workers)
 
 
-class NativeVectorEnv:
+class NativeVectorEnv(TrainAndEvalEnvs):
     """``num_envs`` envs of a ``NativeEnv`` and, for evaluation, fresh ones (the ``HostVectorEnv`` interface).
 
     ``reset(seeds)`` seeds and resets the training envs; ``step(actions)``
@@ -138,22 +139,6 @@ class NativeVectorEnv:
         if self._eval is None or self._eval.fields is None:
             raise RuntimeError("no evaluation envs: call eval_reset(seeds) first")
         return self._eval.fields
-
-    def get_state(self) -> np.ndarray:
-        """``[num_envs, W]`` uint32: every training env's whole state (``set_state`` restores it)."""
-        return self._train.get_state()
-
-    def set_state(self, state) -> None:
-        self._train.set_state(state)
-
-    def close_eval(self):
-        if self._eval is not None:
-            self._eval.close()
-            self._eval = None
-
-    def close(self):
-        self._train.close()
-        self.close_eval()
 
 
 def _words(x: np.ndarray) -> np.ndarray:
@@ -209,7 +194,7 @@ class _Envs:
         reward, _ = self.task.reward(np, before, after, action)
         terminated = np.asarray(self.task.terminated(np, after), bool)
         self.steps += 1
-        truncated = tasks.truncated(np, self.steps, terminated, self.episode_length)
+        truncated = brax_model.truncated(np, self.steps, terminated, self.episode_length)
         final_obs = self._obs(after)
         obs = final_obs
         done = terminated | truncated
@@ -239,17 +224,7 @@ class _Envs:
         return np.concatenate(self._parts(), axis=1)
 
     def set_state(self, state) -> None:
-        state = np.ascontiguousarray(state, np.uint32)
-        if state.shape != (self.num_envs, self.state_width()):
-            raise ValueError(f"state must have shape {(self.num_envs, self.state_width())}, got {state.shape}")
-        at = 0
-
-        def take(words: int) -> np.ndarray:
-            nonlocal at
-            out = np.ascontiguousarray(state[:, at:at + words])
-            at += words
-            return out
-
+        take = state_reader(state, (self.num_envs, self.state_width()))
         self.physics.set_state(take(2 * (self.physics.nstate + self.physics.model.nv)).view(np.float64))
         shapes = self.physics.field_shapes()
         self.fields = {name: take(2 * int(np.prod(shapes[name]))).view(np.float64).reshape((-1,) + shapes[name])

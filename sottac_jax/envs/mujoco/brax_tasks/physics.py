@@ -24,7 +24,7 @@ the trajectory is ``mj_step``'s to ~1e-12 over 10 env steps, not bit for bit
 
 The fields ``step`` returns follow brax's MJX pipeline state, under the
 names ``mujoco.MjData`` and ``mjx.Data`` both give them (what
-``sottac_jax.envs.tasks`` reads): ``qpos``, ``qvel`` after the env step, and
+``sottac_jax.envs.mujoco.brax_tasks`` reads): ``qpos``, ``qvel`` after the env step, and
 the fields of the forward pass at the start of its last substep (``mjx.step``
 is forward-then-integrate, and brax reads ``data.xpos`` after it): per body,
 the world included, ``xpos``, ``xquat``, ``xipos``, ``ximat [.., 9]``,
@@ -51,8 +51,7 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from sottac_jax.envs import tasks
-from sottac_jax.envs.base import NATIVE_ENVS
+from sottac_jax.envs.mujoco.brax_tasks import NATIVE_ENVS, model as brax_model
 from sottac_jax.envs.brax_env import import_brax
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
@@ -86,10 +85,10 @@ def model_with_sensors(env_id: str) -> mujoco.MjModel:
     """brax's model of ``env_id`` with the sensors that give ``FIELDS`` appended: the MJCF of brax's env,
     its jointless bodies fused into their parents by MuJoCo's own compiler (``fusestatic``, which gives
     ``brax.io.mjcf.load_mjmodel``'s model array for array: ``test_native_physics``), with the solver
-    options brax's mjx env sets (``tasks.set_mjx_options``; ``option_mismatches`` checks them against
+    options brax's mjx env sets (``brax_model.set_mjx_options``; ``option_mismatches`` checks them against
     brax's own system). Built without JAX: under several processes brax's MJX system lives on the
     first process's device, which the others cannot read."""
-    spec = mujoco.MjSpec.from_file(str(tasks.model_path(env_id)))
+    spec = mujoco.MjSpec.from_file(str(brax_model.model_path(env_id)))
     spec.compiler.fusestatic = True
     fused = spec.compile()
     # A sensor on a body keeps MuJoCo from fusing it, so the sensors go only on the bodies that survive.
@@ -105,16 +104,16 @@ def model_with_sensors(env_id: str) -> mujoco.MjModel:
             spec.add_sensor(name=f"native_qfrc_actuator_{joint.name}", type=_S.mjSENS_JOINTACTFRC,
                             objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=joint.name)
     mj = spec.compile()
-    base, task = tasks.load_model(env_id)
+    base, task = brax_model.load_model(env_id)
     if (mj.nbody, mj.nq, mj.nv, mj.nu, mj.ngeom) != (base.nbody, base.nq, base.nv, base.nu, base.ngeom):
         raise RuntimeError(f"MuJoCo's fusestatic gave another model of {env_id} than brax.io.mjcf.load_mjmodel "
                            "(bodies, dofs, actuators or geoms differ): brax's MJCF loading changed")
-    return tasks.set_mjx_options(mj, task)
+    return brax_model.set_mjx_options(mj, task)
 
 
 def frame_skip(env_id: str) -> int:
     """The physics steps of one env step of brax's ``env_id`` (its ``n_frames``)."""
-    _, task = tasks.load_model(env_id)
+    _, task = brax_model.load_model(env_id)
     return int(task.n_frames)
 
 
