@@ -23,6 +23,9 @@ then ``rollout_steps`` steps of uniform random actions with automatic
 resets, no learner) and the run's first compile as ``train`` does it
 (``driver.compile``: the programs side by side, ``compile_all``), and prints
 the ratio of the run's first compile to the bare loop's.
+
+The figures go to ``--out`` (JSON: ``experiments.bench_pages``); ``--page``
+writes the speed page's table from a record and runs nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import argparse
 import statistics
 import time
 
+from experiments import bench_pages
 from sottac_jax.actors.methods import METHODS
 from sottac_jax.defaults import default_config
 
@@ -43,7 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=1, help="compiles of each kind; medians are reported")
     parser.add_argument("--pieces", action="store_true",
                         help="also the chunk's parts alone: rollout, learner update, reset")
+    bench_pages.add_arguments(parser, "docs/results/speed/bench_compile-ENV.json")
     args = parser.parse_args(argv)
+    if bench_pages.page_only(parser, args, "bench_compile", page_markdown):
+        return 0
     if args.repeats < 1:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")
     import jax
@@ -60,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     if envs.get_spec(config.env).host:
         parser.error(f"{config.env} is stepped on the host; this measures the scan-driven envs' programs")
     compile_cache.disable()
+    record = bench_pages.new_record("bench_compile", argv)
     driver = JaxDriver(config, envs.make_env(config.env))
     lanes = config_lanes(config).pad(driver.mesh.width(len(config.seeds)))
     seconds: dict[str, list[float]] = {}
@@ -82,22 +90,54 @@ def main(argv: list[str] | None = None) -> int:
             timed(name, low.compile)
         jax.clear_caches()
         timed("first", lambda: JaxDriver(config, driver.env, driver.mesh).compile(lanes))
-    med = {name: statistics.median(t) for name, t in seconds.items()}
+    record.update(env=config.env, method=config.method, seeds=list(config.seeds), devices=driver.mesh.num_devices,
+                  num_envs=config.num_envs, rollout_steps=config.rollout_steps,
+                  iterations_per_chunk=config.iterations_per_chunk, repeats=args.repeats, pieces=args.pieces,
+                  bare_loop_s=seconds.pop(bare_name), first_compile_s=seconds.pop("first"),
+                  seconds=seconds)
     print(f"{config.env} / {config.method}: {len(config.seeds)} lanes on {driver.mesh.num_devices} device(s), "
           f"batch {config.num_envs} x "
           f"{config.rollout_steps}, chunk {config.iterations_per_chunk}; medians of {args.repeats}")
     print("| program | s |")
     print("|---|---|")
-    first, bare = med.pop("first"), med.pop(bare_name)
+    med, serial, first, bare = summarize(record)
     for name, t in med.items():
         print(f"| {name} | {t:.1f} |")
-    serial = sum(t for name, t in med.items() if not name.startswith("piece"))
     print(f"| the run's programs lowered, then compiled one after another | {serial:.1f} |")
     print(f"| **the run's first compile**, as train (lowered, compiled side by side: driver.compile) | {first:.1f} |")
     print(f"| {bare_name} | {bare:.1f} |")
     print(f"ratio, the run's first compile / the bare loop: {first / bare:.2f}x "
           f"(lowered and compiled one after another: {serial / bare:.2f}x)")
+    out = bench_pages.write_record(record, args.out or f"docs/results/speed/bench_compile-{args.env}.json")
+    print(f"record written to {out}")
     return 0
+
+
+def summarize(record: dict) -> tuple[dict[str, float], float, float, float]:
+    """Medians over the repeats: per program (the lowering first, then the programs and any pieces), the
+    lowering and programs one after another (pieces left out), the run's first compile, the bare loop."""
+    med = {name: statistics.median(t) for name, t in record["seconds"].items()}
+    serial = sum(t for name, t in med.items() if not name.startswith("piece"))
+    return med, serial, statistics.median(record["first_compile_s"]), statistics.median(record["bare_loop_s"])
+
+
+def page_markdown(record: dict, record_path: str) -> str:
+    """The speed page's table of a record: the env's row, each program's compile seconds alone (after the
+    lowering), their sum, the run's first compile as train does it, the bare loop and the ratio."""
+    med, serial, first, bare = summarize(record)
+    lines = [bench_pages.headline(
+        record, record_path, f"{record['method']}, {len(record['seeds'])} lanes on {record['devices']} device(s), "
+        f"batch {record['num_envs']} × {record['rollout_steps']}, chunk {record['iterations_per_chunk']}, the "
+        f"persistent compilation cache off, each program lowered afresh and compiled alone, median of "
+        f"{record['repeats']}; the bare loop: every lane's envs reset, then {record['rollout_steps']} steps of "
+        f"random actions with automatic resets, lowered and compiled"), "",
+        "| env | " + " | ".join(name.removeprefix("the run's programs: ") for name in med) +
+        " | lowered, then compiled one after another | **the run's first compile** (side by side, as train) | "
+        "bare loop | ratio: first compile / bare loop (one after another) |",
+        "|---|" + "---|" * (len(med) + 4),
+        f"| {record['env']} | " + " | ".join(f"{t:.1f} s" for t in med.values()) +
+        f" | {serial:.1f} s | **{first:.1f} s** | {bare:.1f} s | **{first / bare:.2f}×** ({serial / bare:.2f}×) |"]
+    return "\n".join(lines)
 
 
 def bare_loop(env, num_envs: int, steps: int, keys):

@@ -24,6 +24,9 @@ the median over repeats, a ratio the median of the per-repeat ratios to the
 gradient timed in the same round, which keeps it steady when other processes
 load the machine. Compile time (lower + compile) is reported separately.
 
+The figures go to ``--out`` (JSON: ``experiments.bench_pages``); ``--page``
+writes the speed page's table from a record and runs nothing.
+
     python -m experiments.bench_curvature [--batches 2048 16384] [--quick]
 """
 
@@ -31,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import statistics
 import time
 from typing import Callable, NamedTuple
@@ -39,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from experiments import bench_pages
 from sottac_jax.core import curvature
 from sottac_jax.core.policies import GaussianMLP, LinearSoftmax, Policy
 
@@ -229,28 +234,44 @@ def _table(header: list[str], lines: list[list[str]]) -> str:
     return "\n".join([fmt(header), rule, *map(fmt, lines)])
 
 
-def format_results(rows: list[Row]) -> str:
-    """The timing table, the compile-time table and the missed targets."""
-    timing, compiles, misses = [], [], []
+def with_ratios(rows: list[Row]):
+    """``(row, build+apply ratio, apply ratio or None)`` per row: the ratios to the gradient of its
+    policy and N (the row before its operators)."""
     for row in rows:
         if row.apply is None:
             gradient = row.build_apply
+        yield row, row.build_apply.ratio(gradient), None if row.apply is None else row.apply.ratio(gradient)
+
+
+def missed(row: Row, ratio: float, apply_ratio: float | None) -> list[str]:
+    """The targets an operator's row misses, as ``format_results`` lists them."""
+    if apply_ratio is None:
+        return []
+    where = f"{row.policy} N={row.n} {row.quantity}"
+    return ([f"{where} build+apply {ratio:.2f}×"] if ratio > BUILD_APPLY_TARGET else []) + (
+        [f"{where} apply {apply_ratio:.2f}×"] if apply_ratio >= APPLY_TARGET else [])
+
+
+def targets_lines(misses: list[str]) -> list[str]:
+    return [f"Targets: build+apply ≤ {BUILD_APPLY_TARGET}× gradient, "
+            f"apply (linearised) < {APPLY_TARGET}× gradient.",
+            "Missed: " + ("; ".join(misses) if misses else "none.")]
+
+
+def format_results(rows: list[Row]) -> str:
+    """The timing table, the compile-time table and the missed targets."""
+    timing, compiles, misses = [], [], []
+    for row, ratio, apply_ratio in with_ratios(rows):
         cells = [row.policy, str(row.n), row.quantity]
-        ratio = row.build_apply.ratio(gradient)
         line = cells + [f"{1e3 * row.build_apply.median_s:.3f}", f"{ratio:.2f}"]
         compile_line = cells + [f"{row.build_apply.compile_s:.2f}", str(row.build_apply.inner)]
         if row.apply is None:
             line += ["", ""]
             compile_line += ["", ""]
         else:
-            apply_ratio = row.apply.ratio(gradient)
             line += [f"{1e3 * row.apply.median_s:.3f}", f"{apply_ratio:.2f}"]
             compile_line += [f"{row.apply.compile_s:.2f}", str(row.apply.inner)]
-            where = f"{row.policy} N={row.n} {row.quantity}"
-            if ratio > BUILD_APPLY_TARGET:
-                misses.append(f"{where} build+apply {ratio:.2f}×")
-            if apply_ratio >= APPLY_TARGET:
-                misses.append(f"{where} apply {apply_ratio:.2f}×")
+            misses += missed(row, ratio, apply_ratio)
         timing.append(line)
         compiles.append(compile_line)
     header = ["policy", "N", "quantity"]
@@ -272,11 +293,54 @@ def format_results(rows: list[Row]) -> str:
                 compiles,
             ),
             "",
-            f"Targets: build+apply ≤ {BUILD_APPLY_TARGET}× gradient, "
-            f"apply (linearised) < {APPLY_TARGET}× gradient.",
-            "Missed: " + ("; ".join(misses) if misses else "none."),
+            *targets_lines(misses),
         ]
     )
+
+
+def _timing_record(timing: Timing | None) -> dict | None:
+    return None if timing is None else {"compile_s": timing.compile_s, "inner": timing.inner,
+                                        "samples_s": list(timing.samples)}
+
+
+def _timing(record: dict | None) -> Timing | None:
+    return None if record is None else Timing(record["compile_s"], record["inner"], tuple(record["samples_s"]))
+
+
+def record_rows(rows: list[Row]) -> list[dict]:
+    """The rows as JSON: per quantity its compile seconds, K and seconds per iteration of every repeat."""
+    return [{"policy": r.policy, "n": r.n, "quantity": r.quantity, "build_apply": _timing_record(r.build_apply),
+             "apply": _timing_record(r.apply)} for r in rows]
+
+
+def _ms(seconds: float) -> str:
+    """Milliseconds to three significant figures."""
+    ms = 1e3 * seconds
+    return f"{ms:.{max(0, 2 - math.floor(math.log10(ms)))}f}" if ms > 0 else f"{ms:.3f}"
+
+
+def page_markdown(record: dict, record_path: str) -> str:
+    """The speed page's table of a record: per policy and N the gradient's time, then per operator
+    build+apply and apply as multiples of it; the targets and the misses below."""
+    rows = [Row(r["policy"], r["n"], r["quantity"], _timing(r["build_apply"]), _timing(r["apply"]))
+            for r in record["rows"]]
+    inner = (f"K = {record['inner']}" if record["inner"] else
+             f"K the smallest power of two running ≥ {record['min_time_s']} s")
+    lines = [bench_pages.headline(
+        record, record_path, f"jax {record['jax']} on {record['device']}, float32, median of {record['repeats']} "
+        f"repeats, {inner}; each cell build+apply / apply (linearised), the medians of the per-round ratios "
+        f"to the gradient"), "",
+        "| policy | N | gradient ms | " + " | ".join(dict.fromkeys(r.quantity for r in rows if r.apply)) + " |",
+        "|---|---|---|" + "---|" * len({r.quantity for r in rows if r.apply})]
+    misses, table = [], {}
+    for row, ratio, apply_ratio in with_ratios(rows):
+        if apply_ratio is None:
+            table[row.policy, row.n] = [row.policy, str(row.n), _ms(row.build_apply.median_s)]
+        else:
+            table[row.policy, row.n].append(f"{ratio:.2f}× / {apply_ratio:.2f}×")
+            misses += missed(row, ratio, apply_ratio)
+    lines += ["| " + " | ".join(cells) + " |" for cells in table.values()]
+    return "\n".join(lines + [""] + targets_lines(misses))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -313,7 +377,10 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="smoke test, mostly compile time: small policies, N = 64, K = 2, 2 repeats (overrides the flags above)",
     )
+    bench_pages.add_arguments(parser, "docs/results/speed/bench_curvature.json")
     args = parser.parse_args(argv)
+    if bench_pages.page_only(parser, args, "bench_curvature", page_markdown):
+        return
     cases = CASES
     if args.quick:
         cases, args.batches, args.inner, args.repeats = QUICK_CASES, [64], 2, 2
@@ -321,6 +388,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--batches, --repeats and --inner must be positive")
     settings = Settings(args.inner, args.repeats, args.min_time)
 
+    record = bench_pages.new_record("bench_curvature", argv)
     start = time.perf_counter()
     device = jax.devices()[0]
     print(f"jax {jax.__version__} on {device.platform} ({device.device_kind}), median of {args.repeats} repeats\n")
@@ -332,7 +400,14 @@ def main(argv: list[str] | None = None) -> None:
         for row in bench_case(case, n, settings, jax.random.fold_in(key, n))
     ]
     print(format_results(rows))
-    print(f"\nTotal runtime: {time.perf_counter() - start:.1f} s")
+    total_s = time.perf_counter() - start
+    print(f"\nTotal runtime: {total_s:.1f} s")
+    record.update(jax=jax.__version__, device=f"{device.platform} ({device.device_kind})", quick=args.quick,
+                  batches=args.batches, repeats=args.repeats, inner=args.inner, min_time_s=args.min_time,
+                  seed=args.seed, targets={"build_apply": BUILD_APPLY_TARGET, "apply": APPLY_TARGET},
+                  rows=record_rows(rows), total_s=total_s)
+    out = bench_pages.write_record(record, args.out or "docs/results/speed/bench_curvature.json")
+    print(f"record written to {out}")
 
 
 if __name__ == "__main__":

@@ -65,6 +65,25 @@ def headline(record: dict, record_path: str, what: str) -> str:
             f"{record['date']} (code {code}); {what}{load}. Record: [{path.name}]({link}).")
 
 
+def add_arguments(parser, default_out: str) -> None:
+    """A bench command's ``--out`` (default ``None``: then ``default_out``, as the help says), ``--page``
+    and ``--record``."""
+    parser.add_argument("--out", default=None, help=f"the JSON record (default {default_out})")
+    parser.add_argument("--page", metavar="PAGE", help="write PAGE's generated table from --record (runs nothing)")
+    parser.add_argument("--record", help="with --page: the record")
+
+
+def page_only(parser, args, command: str, render) -> bool:
+    """With ``--page`` (which needs ``--record``), write the page's block from the record and say so:
+    the command then measures nothing."""
+    if not args.page:
+        return False
+    if not args.record:
+        parser.error("--page needs --record")
+    write_page(command, args.page, args.record, render)
+    return True
+
+
 def write_page(command: str, page: str, record_path: str, render) -> None:
     """Replace ``page``'s block under ``command``'s marker with ``render(record, record_path)``."""
     path = pathlib.Path(page)

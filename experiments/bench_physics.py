@@ -1,8 +1,7 @@
-"""Native MuJoCo (``sottac_jax.envs.mujoco.brax_tasks.physics``) against MJX: the physics alone, or the whole trainer.
+"""Native MuJoCo (``sottac_jax.envs.mujoco.brax_tasks.physics``) against MJX: the physics alone.
 
     python -m experiments.bench_physics                         # humanoid and reacher, 64 envs
     python -m experiments.bench_physics --env humanoid --envs 256 --repeats 5
-    python -m experiments.bench_physics --trainer               # the trainer on each physics
 
 For each env, in one process, from the same start states and random controls
 (inside the actuators' ctrl range): env-steps/s of
@@ -17,16 +16,12 @@ For each env, in one process, from the same start states and random controls
 
 Each rate is the median of ``--repeats`` timed runs of ``--steps`` env steps,
 the measurements of one repeat taken back to back so that load from other
-processes hits all alike.
+processes hits all alike. The process's peak RSS is printed at the end (the
+largest of everything measured before it). The whole trainer on each physics
+is ``python -m experiments.bench_train --env humanoid --physics native mjx``.
 
-``--trainer`` measures the whole trainer instead, for each env and physics
-(``native`` then ``mjx``) at the defaults of ``--method`` (lanes, envs,
-rollout length): the driver's first compile (``Driver.compile``: every
-program of a run), then ``--chunks`` training chunks after one untimed
-chunk, as env-steps/s of all seeds; for native physics also the share of an
-iteration in the rollout (the policy's ``act`` per step, the physics and the
-task) and in the learner's update. The process's peak RSS is printed at the
-end (the largest of everything measured before it).
+The figures go to ``--out`` (JSON: ``experiments.bench_pages``); ``--page``
+writes the speed page's table from a record and runs nothing.
 """
 
 from __future__ import annotations
@@ -38,6 +33,7 @@ import time
 
 import numpy as np
 
+from experiments import bench_pages
 from sottac_jax.envs.mujoco.brax_tasks import model as brax_model, physics as native_physics
 
 
@@ -85,7 +81,9 @@ def mjx_rate(init, step, qpos, qvel, ctrl) -> float:
     return ctrl.shape[0] * ctrl.shape[1] / (time.perf_counter() - start)
 
 
-def bench_env(env_id: str, num_envs: int, steps: int, repeats: int, threads: list[int]) -> None:
+def bench_env(env_id: str, num_envs: int, steps: int, repeats: int, threads: list[int]) -> dict:
+    """Prints ``env_id``'s rates; returns its frame skip, every repeat's env-steps/s per executor and
+    MJX's compile seconds."""
     env = native_physics.brax_env(env_id)
     frame_skip = int(env._n_frames)
     models = {"": native_physics.model_with_sensors(env_id),
@@ -114,53 +112,7 @@ def bench_env(env_id: str, num_envs: int, steps: int, repeats: int, threads: lis
         listed = ", ".join(f"{v:.0f}" for v in values)
         print(f"  {name:<30} {median:>10.0f}  ({median / mjx_median:.2f}x mjx)  [{listed}]")
     print(f"  mjx compile: init {compile_s['init']:.1f} s, step {compile_s['step']:.1f} s; native: nothing to compile")
-
-
-def bench_trainer(env_id: str, physics: str, method: str, chunks: int) -> dict:
-    """The trainer of ``(env_id, method)`` at its defaults on ``physics``: compile seconds, env-steps/s."""
-    import jax
-
-    from sottac_jax.defaults import default_config
-    from sottac_jax.training.drivers import make_driver
-    from sottac_jax.training.lanes import config_lanes
-
-    config = default_config(env_id, method, physics=physics).validate()
-    driver = make_driver(config)
-    try:
-        lanes = config_lanes(config).pad(driver.mesh.width(len(config.seeds)))
-        compile_s = driver.compile(lanes)
-        state = driver.init(lanes)
-        state, metrics = driver.chunk(state)  # untimed: first-call work outside the compile
-        jax.block_until_ready(metrics)
-        timing = getattr(driver, "timing", None)
-        before = (timing.rollout_s, timing.update_s) if timing is not None else None
-        start = time.perf_counter()
-        for _ in range(chunks):
-            state, metrics = driver.chunk(state)
-            jax.block_until_ready(metrics)
-        elapsed = time.perf_counter() - start
-    finally:
-        driver.close()
-    steps = len(config.seeds) * chunks * config.iterations_per_chunk * config.batch_size
-    out = {"compile_s": compile_s, "rate": steps / elapsed, "lanes": len(config.seeds), "envs": config.num_envs,
-           "chunk_steps": steps // chunks}
-    if before is not None:
-        out["rollout_share"] = (timing.rollout_s - before[0]) / elapsed
-        out["update_share"] = (timing.update_s - before[1]) / elapsed
-    return out
-
-
-def trainer_rows(env_id: str, method: str, chunks: int) -> None:
-    rows = {physics: bench_trainer(env_id, physics, method, chunks) for physics in ("native", "mjx")}
-    first = rows["native"]
-    print(f"{env_id} / {method} trainer: {first['lanes']} seeds x {first['envs']} envs, {chunks} chunks of "
-          f"{first['chunk_steps']:,} env steps (all seeds) after one untimed")
-    for physics, r in rows.items():
-        split = (f"; rollout {r['rollout_share']:.0%}, update {r['update_share']:.0%} of the time"
-                 if "rollout_share" in r else "")
-        print(f"  {physics:<6} compile {r['compile_s']:6.1f} s, {r['rate']:8.0f} env-steps/s{split}")
-    print(f"  native / mjx: {rows['native']['rate'] / rows['mjx']['rate']:.2f}x env-steps/s, "
-          f"{rows['native']['compile_s'] / rows['mjx']['compile_s']:.2f}x compile seconds")
+    return {"frame_skip": frame_skip, "rates": rates, "mjx_compile_s": compile_s}
 
 
 def main(argv=None) -> int:
@@ -170,26 +122,44 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=200, help="env steps per timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of each measurement (median reported)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="native nthread values")
-    parser.add_argument("--trainer", action="store_true", help="time the whole trainer on each physics instead")
-    parser.add_argument("--method", default="acgn2", help="with --trainer: the method whose defaults run")
-    parser.add_argument("--chunks", type=int, default=2, help="with --trainer: timed chunks")
+    bench_pages.add_arguments(parser, "docs/results/speed/bench_physics.json")
     args = parser.parse_args(argv)
-    if args.trainer:
-        if args.chunks < 1:
-            parser.error(f"--chunks must be a positive integer, got {args.chunks}")
-        for env_id in args.env:
-            trainer_rows(env_id, args.method, args.chunks)
-        print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    if bench_pages.page_only(parser, args, "bench_physics", page_markdown):
         return 0
     for name, value in (("--envs", args.envs), ("--steps", args.steps), ("--repeats", args.repeats)):
         if value < 1:
             parser.error(f"{name} must be a positive integer, got {value}")
     if min(args.threads) < 1:
         parser.error(f"--threads must be positive integers, got {args.threads}")
+    record = bench_pages.new_record("bench_physics", argv)
+    record.update(num_envs=args.envs, steps=args.steps, repeats=args.repeats, threads=args.threads, results={})
     for env_id in args.env:
-        bench_env(env_id, args.envs, args.steps, args.repeats, args.threads)
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+        record["results"][env_id] = bench_env(env_id, args.envs, args.steps, args.repeats, args.threads)
+    record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {record['peak_rss_mib']:.0f} MiB")
+    out = bench_pages.write_record(record, args.out or "docs/results/speed/bench_physics.json")
+    print(f"record written to {out}")
     return 0
+
+
+def page_markdown(record: dict, record_path: str) -> str:
+    """The speed page's table of a record: per env the median env-steps/s of each executor (a native one's
+    ratio to mjx beside it) and MJX's compile seconds."""
+    names = list(dict.fromkeys(name for env in record["results"].values() for name in env["rates"]))
+    lines = [bench_pages.headline(
+        record, record_path, f"{record['num_envs']} envs, {record['steps']} env steps per timed run, median "
+        f"env-steps/s of {record['repeats']} repeats (the executors one after another in each), random controls "
+        f"from the same start states; peak RSS {record['peak_rss_mib']:,.0f} MiB"), "",
+        "| env | " + " | ".join(names) + " | MJX compile (init, step) |",
+        "|---|" + "---|" * (len(names) + 1)]
+    for env_id, env in record["results"].items():
+        med = {name: statistics.median(values) for name, values in env["rates"].items()}
+        cells = [f"{med[name]:,.0f}" + ("" if name == "mjx" else f" ({med[name] / med['mjx']:.2f}× mjx)")
+                 if name in med else "–" for name in names]
+        compile_s = env["mjx_compile_s"]
+        lines.append(f"| {env_id} | " + " | ".join(cells) +
+                     f" | {compile_s['init']:.1f} s, {compile_s['step']:.1f} s |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

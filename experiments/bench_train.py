@@ -111,14 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[42, 100, 2026, 777, 1234], help="run seeds")
     parser.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the env's)")
     parser.add_argument("--repeats", type=int, default=3, help="independent runs of each physics; medians reported")
-    parser.add_argument("--out", default=None, help="the JSON record (default docs/results/speed/bench_train-ENV.json)")
-    parser.add_argument("--page", metavar="PAGE", help="write PAGE's generated table from --record (runs nothing)")
-    parser.add_argument("--record", help="with --page: the record")
+    bench_pages.add_arguments(parser, "docs/results/speed/bench_train-ENV.json")
     args = parser.parse_args(argv)
-    if args.page:
-        if not args.record:
-            parser.error("--page needs --record")
-        bench_pages.write_page("bench_train", args.page, args.record, page_markdown)
+    if bench_pages.page_only(parser, args, "bench_train", page_markdown):
         return 0
     if args.repeats < 1:
         parser.error(f"--repeats must be a positive integer, got {args.repeats}")

@@ -107,10 +107,12 @@ def test_host_stepped_lanes_over_two_processes_are_bit_for_bit_one_process(tmp_p
 
 
 @pytest.mark.slow
-def test_native_physics_lanes_over_two_processes_are_one_process_and_resume_on_one(tmp_path):
-    """Reacher on native MuJoCo: each process steps its own three lanes' envs, and the checkpoint
-    (every lane's envs, gathered) continues on one process as one process's run of the whole budget."""
-    argv = ["experiments.sweep", "--env", "reacher", "--physics", "native", "--method", "npg", "--seeds", "42",
+@pytest.mark.parametrize("env", ["reacher", "Hopper-v5"])
+def test_native_physics_lanes_over_two_processes_are_one_process_and_resume_on_one(env, tmp_path):
+    """brax's Reacher and Gymnasium's Hopper on native MuJoCo: each process steps its own three lanes'
+    envs, and the checkpoint (every lane's envs, gathered) continues on one process as one process's run
+    of the whole budget."""
+    argv = ["experiments.sweep", "--env", env, "--physics", "native", "--method", "npg", "--seeds", "42",
             "100", "7", "--grid", "actor_lr=3,6", "--total-steps", str(STEPS), "--quiet", "--no-compile-cache",
             *FLAGS]
     laid = tmp_path / "laid"
@@ -118,7 +120,7 @@ def test_native_physics_lanes_over_two_processes_are_one_process_and_resume_on_o
     for p in procs:
         assert p.returncode == 0, p.stderr
     assert json.loads((laid / "summary.json").read_text())["processes"] == 2
-    config = default_config("reacher", "npg", physics="native", seeds=(42, 100, 7), total_steps=2 * STEPS, **TINY)
+    config = default_config(env, "npg", physics="native", seeds=(42, 100, 7), total_steps=2 * STEPS, **TINY)
     one = run_sweep(config, {"actor_lr": (3.0, 6.0)}, tmp_path / "one", progress=False)
     one_rows = _rows(tmp_path / "one" / "metrics.csv")
     iters = {r["iteration"] for r in _rows(laid / "metrics.csv")}

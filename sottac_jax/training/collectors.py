@@ -386,9 +386,10 @@ class HostCollector:
             for name, value in (self._vec.step_info().items() if reports else ()):
                 sums[name] += value.reshape(u, n).sum(axis=1)
         self._obs, self._episodes = obs, episodes
-        if reports:  # diverged: a count per iteration; the rest: means over the iteration's steps
+        if reports:  # diverged: a count per iteration; the rest: means over the iteration's steps, in float32
+            # as every metric (and as lanes gathered over processes arrive: JAX's collectives carry float32)
             self._env_rows.append({name: (total if name == "diverged" else total / (horizon * n))[position]
-                                   for name, total in sums.items()})
+                                   .astype(np.float32) for name, total in sums.items()})
         ep = EpisodeStats(ep.return_sum.astype(np.float32), ep.length_sum.astype(np.float32), ep.count)
         if copies:
             traj, ep = (jax.tree.map(lambda x: x[position], tree) for tree in (traj, ep))
