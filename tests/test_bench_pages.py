@@ -3,12 +3,21 @@ other bench commands' tables, each from a hand-built record (nothing is timed)."
 
 from __future__ import annotations
 
+import importlib
 import json
+import re
+from pathlib import Path
 
 import pytest
 
 from experiments import (bench_compile, bench_curvature, bench_lunarlander, bench_pages, bench_physics, bench_sweep,
                          bench_train)
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"<!-- generated: python -m experiments\.(bench_\w+) --page (\S+) --record (\S+) -->\n(.*?)\n"
+                   + re.escape(bench_pages.PAGE_END), re.S)
+# Every results page with a block generated from a benchmark record.
+SPEED_PAGES = sorted(p for p in (ROOT / "docs" / "results").glob("*.md") if BLOCK.search(p.read_text()))
 
 
 def _head(command, **figures):
@@ -123,3 +132,18 @@ def test_lunarlander_rows_and_the_best_of_each():
     text = bench_lunarlander.page_markdown(record, "docs/results/speed/bench_lunarlander.json")
     assert "| 0 | 10,000 | 8,000 | 0.80 | 60% / 30% |" in text and "| 1 | 12,000 | 7,000 | 0.58 |" in text
     assert "| best | **12,000** | **8,000** | **0.67** | |" in text and "compile (incl. worker start) 8.2 s" in text
+
+
+def test_the_speed_pages_exist():
+    assert ROOT / "docs" / "results" / "speed.md" in SPEED_PAGES
+
+
+@pytest.mark.parametrize("page", SPEED_PAGES, ids=lambda p: p.name)
+def test_every_generated_speed_table_is_its_record(page, monkeypatch):
+    """Each block is what its command's ``--page`` writes from the committed record: no hand edits, no
+    record missing, no block left stale by a changed renderer."""
+    monkeypatch.chdir(ROOT)
+    for command, page_arg, record, body in BLOCK.findall(page.read_text()):
+        assert page_arg == page.relative_to(ROOT).as_posix()
+        module = importlib.import_module(f"experiments.{command}")
+        assert module.page_markdown(json.loads(Path(record).read_text()), record) == body, (command, record)
