@@ -16,7 +16,7 @@ from other processes hits all alike, and the ratios to the first are printed.
 For host-stepped envs (native MuJoCo physics, gymnasium) the collector's
 clocks split the time per env step into the rollout (the envs' step, the
 jitted ``act``, the bookkeeping), the learner's update and the evaluation.
-A run of the env's whole budget is projected from the steady-state rate: its
+A run of the env's whole budget (or ``--budget`` steps per seed) is projected from the steady-state rate: its
 compile plus ``seeds × budget`` env steps at the chunks' rate (evaluation left
 out: a short benchmark's final evaluation weighs far more than a long run's).
 
@@ -111,12 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[42, 100, 2026, 777, 1234], help="run seeds")
     parser.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the env's)")
     parser.add_argument("--repeats", type=int, default=3, help="independent runs of each physics; medians reported")
+    parser.add_argument("--budget", type=int, default=None,
+                        help="env steps per seed the whole-run projection is for (default: the env's budget)")
     bench_pages.add_arguments(parser, "docs/results/speed/bench_train-ENV.json")
     args = parser.parse_args(argv)
     if bench_pages.page_only(parser, args, "bench_train", page_markdown):
         return 0
-    if args.repeats < 1:
-        parser.error(f"--repeats must be a positive integer, got {args.repeats}")
+    if args.repeats < 1 or (args.budget is not None and args.budget < 1):
+        parser.error(f"--repeats and --budget must be positive integers, got {args.repeats} and {args.budget}")
 
     from experiments import cli
     from sottac_jax import envs
@@ -129,12 +131,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         built = [default_config(args.env, args.method, **overrides, **({} if p is None else {"physics": p})).validate()
                  for p in args.physics or [None]]
-        budget = default_config(args.env, args.method).total_steps
+        budget = args.budget or default_config(args.env, args.method).total_steps
     except ValueError as err:
         parser.error(str(err))
     cli.use_cpu_cores(built[0])  # before JAX's backends start (resolve_physics starts them)
     compile_cache.disable()  # every compile cold, as a first run on a fresh machine
-    configs = {envs.resolve_physics(c.env, c.physics) or "-": c for c in built}
+    # a MuJoCo env's physics; the others' envs step in the scan (gymnax, brax's MJX) or on the host (gymnasium)
+    configs = {envs.resolve_physics(c.env, c.physics) or ("host" if envs.get_spec(c.env).host else "scan"): c
+               for c in built}
     if len(configs) != len(built):
         parser.error(f"--physics {' '.join(args.physics)}: each physics once")
     budgets = {p: budget for p in configs}

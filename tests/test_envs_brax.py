@@ -186,7 +186,8 @@ def test_humanoid_terminates_when_it_falls():
 @pytest.mark.slow
 def test_humanoid_lanes_step_the_same_at_any_lane_count():
     """Lanes of 32 envs (an outer vmap, as the drivers run them) give the same physics bit for bit
-    at 2 and 5 lanes as at 6 (a flat batch of another size does not: docs/results/speed.md)."""
+    at 2 and 5 lanes as at 6 (a flat batch of another size does not: observations up to 2.2e-5 apart after
+    one step, measured 2026-12-17, in git's history of docs/results/speed.md)."""
     env = make_env("humanoid")
     keys = jax.random.split(jax.random.PRNGKey(0), 6 * 32).reshape(6, 32, 2)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (6, 32, 17), minval=-1.0, maxval=1.0)
