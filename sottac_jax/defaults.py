@@ -130,9 +130,6 @@ GYM_MUJOCO_DEFAULTS = dict(
     eval_every=4,
 )
 ENV_DEFAULTS.update({env_id: GYM_MUJOCO_DEFAULTS for env_id in envs.MUJOCO_TASKS})
-# decisions/hopper-v5.md: "Value-target normalisation" (Walker2d-v5's sweep of the same grid kept it off:
-# decisions/walker2d-v5.md)
-ENV_DEFAULTS["Hopper-v5"] = dict(GYM_MUJOCO_DEFAULTS, value_norm=True)
 # ACGN2 with its trust-region step on the suite: humanoid's (decisions/humanoid.md: "ACGN2's trust-region
 # step") with TRPO's GAE λ 0.95 and advantage standardisation, so that the two differ only in the curvature.
 DEFAULTS.update({(env_id, "acgn2"): dict(actor_lr=10.0, damping=-100.0, max_kl=0.01, line_search=True,
