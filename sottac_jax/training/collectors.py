@@ -12,7 +12,8 @@ only steps environments.
   stepped inside ``lax.scan``.
 - ``HostCollector``: the envs of every lane stepped on the host — gymnasium's
   (``sottac_jax.envs.host_vector``) or MuJoCo's C engine
-  (``sottac_jax.envs.mujoco.brax_tasks.env``) — one jitted, lane-vmapped ``act`` per step.
+  (``sottac_jax.envs.mujoco.env``; brax's tasks: ``sottac_jax.envs.mujoco.brax_tasks.env``) — one
+  jitted, lane-vmapped ``act`` per step.
 """
 
 from __future__ import annotations
