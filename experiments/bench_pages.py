@@ -5,7 +5,7 @@ default: the command line, the date, the machine and code, the figures), and ``-
 the record's tables into the block of ``PAGE`` that its marker names, as the results pages are
 generated from run records:
 
-    <!-- generated: python -m experiments.bench_train --page docs/results/speed.md --record docs/results/speed/bench_train.json -->
+    <!-- generated: python -m experiments.bench_train --page docs/results/speed.md --record docs/results/speed/bench_train-Hopper-v5.json -->
     ... the tables, rewritten on every --page ...
     <!-- end generated -->
 
