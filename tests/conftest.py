@@ -4,7 +4,7 @@ Float64 is switched on per test (``x64``) with ``jax.enable_x64`` as a context
 manager, never globally: the trainer tests run in JAX's float32 default.
 ``variant`` plays the part of ``chex.variants(with_jit=True, without_jit=True)``
 for pytest: a test that takes it runs once under ``jax.jit`` and once eagerly.
-Compiled programs are cached on disk for the session (``JAX_COMPILATION_CACHE_DIR``).
+Compiled programs, every one, are cached on disk across sessions (``JAX_COMPILATION_CACHE_DIR``).
 The test process runs on one CPU device, chosen here before any test runs (the
 processes the tests start choose their own).
 """
@@ -19,6 +19,9 @@ import tempfile
 # the same program compiled twice is loaded the second time.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), f"sottac-jax-test-xla-cache-{os.getuid()}"))
+# Every program, however quick to compile (JAX's default keeps only those over 1 s): the tests'
+# many small programs and eager operations are most of a warm run's compile time.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # MuJoCo picks its OpenGL layer when imported; EGL renders without a display (sottac_jax.runs.video).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -73,5 +76,6 @@ def dense_from_operator(operator, params) -> np.ndarray:
     """kfac-jax style: apply ``operator`` to every basis vector, stack the columns."""
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     eye = np.eye(flat.shape[0], dtype=flat.dtype)
+    operator = jax.jit(operator)  # one program for every column (eager, each column retraces it)
     columns = [ravel(operator(unravel(jnp.asarray(e)))) for e in eye]
     return np.stack([np.asarray(c) for c in columns], axis=1)

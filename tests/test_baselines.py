@@ -110,8 +110,9 @@ def test_trust_region_scale_puts_the_quadratic_model_at_the_bound(method, x64):
                                                                                     batch.actions))(ravel(params))
     fisher = np.asarray(jac.T @ jac) / N
     np.testing.assert_allclose(0.5 * step @ fisher @ step, delta, rtol=1e-10)
-    new_fixed, _ = actor_step("npg" if method == "trpo" else method, SOFTMAX.log_prob, params, batch, step_size=1.0,
-                              **_solve(method))
+    fixed = "npg" if method == "trpo" else method
+    new_fixed, _ = jax.jit(lambda p, b: actor_step(fixed, SOFTMAX.log_prob, p, b, step_size=1.0, **_solve(method)))(
+        params, batch)
     direction = ravel(new_fixed) - ravel(params)
     np.testing.assert_allclose(step, float(info["step_scale"]) * direction, rtol=1e-9, atol=1e-14)
 
@@ -424,8 +425,8 @@ def test_lambda_return_critic_regresses_on_the_returns_of_the_critic_before_the_
     term, trunc = np.asarray(traj.terminated), np.asarray(traj.truncated)
     params = jax.tree.map(lambda x: x.astype(jnp.float64), spec.critic.init(jax.random.PRNGKey(0)))
     opt = optax.adam(0.01)
-    new, _, reported, returns = learner.critic_update(
-        spec, hp._replace(gamma=jnp.float64(0.9), gae_lambda=jnp.float64(0.9), critic_lr=jnp.float64(0.01)),
+    new, _, reported, returns = jax.jit(functools.partial(learner.critic_update, spec))(
+        hp._replace(gamma=jnp.float64(0.9), gae_lambda=jnp.float64(0.9), critic_lr=jnp.float64(0.01)),
         params, opt.init(params), traj, jax.random.PRNGKey(1), None if scale is None else jnp.float64(scale))
     sigma = 1.0 if scale is None else scale
     v = sigma * np.asarray(spec.critic.apply(params, jnp.asarray(obs)))
@@ -454,9 +455,10 @@ def test_value_norm_merges_this_batchs_returns_and_makes_the_update_invariant_to
     ep = EpisodeStats(return_sum=jnp.float32(0), length_sum=jnp.float32(0), count=jnp.int32(0))
     seen = np.array([[5.0], [-1.0], [11.0], [2.0]])  # earlier returns: σ² is (about) their variance
 
+    @jax.jit  # one program for both scales (eager, the update's CG loop dispatches op by op)
     def one_update(c):
         state = learner.init(spec, hp, jax.random.PRNGKey(0))
-        state = state.replace(return_stats=learner.update_stats(state.return_stats, jnp.asarray(c * seen, jnp.float32)))
+        state = state.replace(return_stats=learner.update_stats(state.return_stats, (c * seen).astype(jnp.float32)))
         new_state, _ = learner.update(spec, hp, state, traj._replace(reward=c * traj.reward), ep)
         return state, new_state
 

@@ -70,9 +70,10 @@ def _matrix(operator, params):
 def test_outputs_give_the_log_prob(name):
     policy = POLICIES[name]
     params, obs, actions, _ = _problem(policy)
-    for i in range(N):
-        assert float(policy.output_log_prob(policy.outputs(params, obs[i]), actions[i])) == float(
-            policy.log_prob(params, obs[i], actions[i]))
+    both = jax.jit(jax.vmap(lambda o, a: (policy.output_log_prob(policy.outputs(params, o), a),
+                                          policy.log_prob(params, o, a))))  # one program, not N eager traces
+    via_outputs, direct = both(obs, actions)
+    np.testing.assert_array_equal(np.asarray(via_outputs), np.asarray(direct))
 
 
 @pytest.mark.parametrize("name", POLICIES)

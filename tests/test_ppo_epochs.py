@@ -58,14 +58,16 @@ def _reference(params, batch, key, epochs, minibatches, max_grad_norm):
         clipped = jnp.clip(ratio, 1 - CLIP, 1 + CLIP)
         return jnp.mean(jnp.minimum(ratio * adv, clipped * adv)) + ENTROPY * jnp.mean(_entropy(theta, batch.obs[idx]))
 
+    # (jitted: eager, jax.grad traces the objective anew on every minibatch)
+    grad, log_probs = jax.jit(jax.grad(objective)), jax.jit(_log_probs)
     theta, m, v, count, clipped_later = theta0, jnp.zeros_like(theta0), jnp.zeros_like(theta0), 0, 0
     for epoch_key in jax.random.split(key, epochs):
         perm = np.asarray(jax.random.permutation(epoch_key, N)).reshape(minibatches, -1)
         for idx in perm:
             if count:
-                ratio = np.exp(np.asarray(_log_probs(theta, batch.obs[idx], batch.actions[idx]) - logp_old[idx]))
+                ratio = np.exp(np.asarray(log_probs(theta, batch.obs[idx], batch.actions[idx]) - logp_old[idx]))
                 clipped_later += int(np.sum(np.abs(ratio - 1) > CLIP))
-            g = -jax.grad(objective)(theta, idx)  # the loss is minus the objective
+            g = -grad(theta, idx)  # the loss is minus the objective
             g = g * jnp.minimum(1.0, max_grad_norm / jnp.linalg.norm(g))
             count += 1
             m, v = B1 * m + (1 - B1) * g, B2 * v + (1 - B2) * g**2

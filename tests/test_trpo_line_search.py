@@ -73,7 +73,8 @@ def test_the_line_search_weighs_the_surrogate_by_the_occupancy(seed, obs_scale, 
     params, batch = _problem(seed, obs_scale)
     flat = lambda tree: np.asarray(jax.flatten_util.ravel_pytree(tree)[0])  # noqa: E731
     unravel = jax.flatten_util.ravel_pytree(params)[1]
-    full, _ = actor_step("trpo", POLICY.log_prob, params, batch, **_options(delta, False))  # β Δ, no search
+    full, _ = jax.jit(lambda p, b: actor_step("trpo", POLICY.log_prob, p, b, **_options(delta, False)))(
+        params, batch)  # β Δ, no search
     step = flat(full) - flat(params)
     candidates = [{"theta": unravel(jnp.asarray(flat(params) + 0.8**k * step))["theta"]}
                   for k in range(StepOptions().max_backtracks)]  # the search's default
@@ -91,9 +92,10 @@ def test_the_line_search_weighs_the_surrogate_by_the_occupancy(seed, obs_scale, 
     # (The search's fractions 0.8^k are float32: 1e-7 relative.)
     np.testing.assert_allclose(flat(new), flat(candidates[want]), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(float(info["kl"]), measured[want][1], rtol=1e-6)
-    search = trust_region.line_search(
+    search = jax.jit(lambda params, batch, step: trust_region.line_search(
         trust_region.surrogate_gain(POLICY.log_prob, params, batch.obs, batch.actions,
                                     batch.occupancy * batch.advantages),
-        lambda p: trust_region.mean_kl(POLICY.kl, params, p, batch.obs), params, unravel(jnp.asarray(step)), delta, 10)
+        lambda p: trust_region.mean_kl(POLICY.kl, params, p, batch.obs), params, step, delta, 10))(
+        params, batch, unravel(jnp.asarray(step)))
     np.testing.assert_allclose(float(search.fraction), 0.8**want, rtol=1e-6)
     np.testing.assert_allclose(float(search.gain), measured[want][0], rtol=1e-6)
