@@ -10,7 +10,10 @@ and writes it with the best published figure (``sottac_jax.analysis.aggregate.PU
 reference file. The second reads the run records (``--records``, default
 ``docs/results/run-records``), normalises each task's final returns to 0 (random) and 1 (best
 published), and writes the page's generated block, its figure of performance profiles and the
-numbers (``aggregate.json``) beside the page, in a folder named after it.
+numbers (``aggregate.json``) beside the page, in a folder named after it; and each method not in
+``--baselines`` (default trpo ppo) against each baseline, task by task: one-sided Mann–Whitney on
+the seeds both records have, Holm-adjusted over the tasks × baselines, and whether that method is
+ahead of every baseline on two tasks with its probability of improvement over PPO above 0.5.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reference", default=str(REFERENCE), help=f"the reference file (default {REFERENCE})")
     parser.add_argument("--envs", nargs="+", default=None, help="the tasks of the aggregate")
     parser.add_argument("--methods", nargs="+", default=None, help="the methods compared")
+    parser.add_argument("--baselines", nargs="*", default=["trpo", "ppo"],
+                        help="each other method of --methods is tested against these, task by task (one-sided "
+                             "Mann–Whitney, Holm over tasks × baselines; default trpo ppo; none: no tests)")
     parser.add_argument("--records", default=str(RECORDS), help=f"run records, <env>/<method>/ (default {RECORDS})")
     parser.add_argument("--page", default=None, help="the results page whose generated block is written")
     return parser
@@ -60,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError("give --envs, --methods and --page (or --measure-random ENV...)")
             reference = json.loads(Path(args.reference).read_text())
             scores = aggregate.normalised_scores(Path(args.records), args.envs, args.methods, reference)
+            missing = [b for b in args.baselines if b not in args.methods]
+            if missing:
+                raise ValueError(f"--baselines {' '.join(missing)}: not among --methods {' '.join(args.methods)}")
+            ahead = aggregate.ahead_of_baselines(Path(args.records), args.envs, args.methods, args.baselines)
             if not Path(args.page).exists():
                 raise ValueError(f"{args.page} does not exist; start the page with its title")
     except (ValueError, OSError) as err:
@@ -79,12 +89,14 @@ def main(argv: list[str] | None = None) -> int:
         run_folder.write_json(path, body)
         return 0
     result = aggregate.aggregates(scores)
+    result["ahead"] = aggregate.with_improvement(ahead, result["improvement"])
     page = Path(args.page)
     folder = page.with_suffix("")
     folder.mkdir(parents=True, exist_ok=True)
     aggregate.plot_profiles(folder / "profiles.png", result)
     run_folder.write_json(folder / "aggregate.json", {**result, "reference": reference, "records": args.records})
-    command = " ".join([PROG, "--envs", *args.envs, "--methods", *args.methods, "--records", args.records,
+    command = " ".join([PROG, "--envs", *args.envs, "--methods", *args.methods, "--baselines", *args.baselines,
+                        "--records", args.records,
                         "--reference", args.reference, "--page", args.page])
     body = aggregate.markdown(result, scores, reference, f"{folder.name}/profiles.png")
     run_folder.write_text(page, replace_block(page.read_text(), shlex.join(shlex.split(command)), body))

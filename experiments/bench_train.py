@@ -4,6 +4,7 @@
     python -m experiments.bench_train --env Hopper-v5 --method ppo --total-steps 65536
     python -m experiments.bench_train --env humanoid --physics native mjx --total-steps 65536
     python -m experiments.bench_train --env Hopper-v5 --method trpo --vary curvature_subsample=1,5 --total-steps 65536
+    python -m experiments.bench_train --env humanoid --vary method=acgn2,trpo,ppo --total-steps 32768
 
 Runs the real host loop (``sottac_jax.runs.run.run_experiment``: chunks, metrics,
 periodic evaluation, final evaluation, files) ``--repeats`` times into a
@@ -12,7 +13,7 @@ a cold one), and prints per repeat and as medians the compile time and the
 env-steps/s of all seeds together (compilation excluded), for the whole loop
 (evaluation and host work included) and for the training chunks alone. With
 several ``--physics``, or a field's values (``--vary NAME=V1,V2``, each a run of its
-own, e.g. a method option), the configurations alternate (A B A B ...) so that
+own, e.g. a method option; ``method=A,B``: each method at its own defaults), the configurations alternate (A B A B ...) so that
 load from other processes hits all alike, and the ratios to the first are printed.
 
 For host-stepped envs (native MuJoCo physics, gymnasium) the collector's
@@ -83,12 +84,23 @@ def summarize(record: dict) -> dict[str, dict]:
     return out
 
 
+def varied_configs(env: str, method: str, name: str, values, **overrides) -> list:
+    """The validated configs of ``--vary name=values``: ``method``'s defaults with ``name`` set to each
+    value, or for ``name == "method"`` each method at its own defaults, as a run of it would be."""
+    from sottac_jax.defaults import default_config
+
+    if name == "method":
+        return [default_config(env, v, **overrides).validate() for v in values]
+    return [default_config(env, method, **overrides, **{name: v}).validate() for v in values]
+
+
 def page_markdown(record: dict, record_path: str) -> str:
     """The speed page's table of a record: one row per physics, medians of the repeats."""
     first = next(iter(record["configs"].values()))
+    methods = " / ".join(dict.fromkeys(c["method"] for c in record["configs"].values()))
     med = summarize(record)
     lines = [bench_pages.headline(
-        record, record_path, f"{first['env']} / {first['method']}, {first['seeds']} seeds × {first['steps']:,} env "
+        record, record_path, f"{first['env']} / {methods}, {first['seeds']} seeds × {first['steps']:,} env "
         f"steps per repeat, median of {record['repeats']} repeats, cold compiles (persistent cache off)"), "",
         f"| {'setting' if record.get('vary') else 'physics'} | compile s | "
         "env-steps/s, all seeds (evaluation included) | chunks only | "
@@ -115,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the env's)")
     parser.add_argument("--repeats", type=int, default=3, help="independent runs of each physics; medians reported")
     parser.add_argument("--vary", default=None, metavar="NAME=V1,V2",
-                        help="a TrainConfig field's values to compare, alternating (instead of several --physics)")
+                        help="a TrainConfig field's values to compare, alternating (instead of several --physics); "
+                             "method=A,B compares methods, each at its own defaults")
     parser.add_argument("--budget", type=int, default=None,
                         help="env steps per seed the whole-run projection is for (default: the env's budget)")
     bench_pages.add_arguments(parser, "docs/results/speed/bench_train-ENV.json")
@@ -140,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError("--vary compares one field's values: give at most one --physics")
             name, values = sweep_cli.parse_grid([args.vary]).popitem()
             physics = {} if not args.physics else {"physics": args.physics[0]}
-            built = [default_config(args.env, args.method, **overrides, **physics, **{name: v}).validate()
-                     for v in values]
+            built = varied_configs(args.env, args.method, name, values, **overrides, **physics)
             labels = [f"{name}={v}" for v in values]
         else:
             built = [default_config(args.env, args.method, **overrides, **({} if p is None else {"physics": p}))

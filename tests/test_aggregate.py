@@ -105,7 +105,7 @@ def test_the_command_writes_the_pages_block_its_figure_and_numbers(tmp_path, mon
     (tmp_path / "ref.json").write_text(json.dumps(REFERENCE))
     page = tmp_path / "agg.md"
     page.write_text("# Title\n\nIntro.\n")
-    argv = ["--envs", "A", "B", "--methods", "x", "y", "--records", str(records), "--reference",
+    argv = ["--envs", "A", "B", "--methods", "x", "y", "--baselines", "--records", str(records), "--reference",
             str(tmp_path / "ref.json"), "--page", str(page)]
     assert aggregate_cli.main(argv) == 0
     text = page.read_text()
@@ -113,3 +113,68 @@ def test_the_command_writes_the_pages_block_its_figure_and_numbers(tmp_path, mon
     assert "| x | y | " in text and (tmp_path / "agg" / "profiles.png").stat().st_size > 0
     saved = json.loads((tmp_path / "agg" / "aggregate.json").read_text())
     assert saved["seeds"] == [1, 2, 3] and saved["tasks"] == ["A", "B"]
+
+
+def _ten_seed_records(tmp_path):
+    """z ahead of x and y on A (every seed higher), level with them on B."""
+    rng = np.random.default_rng(0)
+    base = {t: rng.normal(size=10) for t in ("A", "B")}
+    finals = {("A", "x"): base["A"], ("A", "y"): base["A"] + 0.1, ("A", "z"): base["A"] + 5.0,
+              ("B", "x"): base["B"], ("B", "y"): base["B"][::-1].copy(), ("B", "z"): base["B"] + 0.01}
+    for (env, method), values in finals.items():
+        folder = tmp_path / env / method
+        folder.mkdir(parents=True)
+        seeds = [{"seed": s, "final_return": float(v)} for s, v in enumerate(values)]
+        (folder / "summary.json").write_text(json.dumps({"seeds": seeds}))
+    return tmp_path, finals
+
+
+def test_a_candidate_is_ahead_where_holms_adjusted_one_sided_tests_say_so(tmp_path):
+    records, finals = _ten_seed_records(tmp_path)
+    (entry,) = aggregate.ahead_of_baselines(records, ["A", "B"], ["z", "x", "y"], ["x", "y"])
+    assert entry["method"] == "z" and entry["min_seeds"] == 10
+    raw = [sps.mannwhitneyu(finals[(t, "z")], finals[(t, b)], alternative="greater").pvalue
+           for t in ("A", "B") for b in ("x", "y")]
+    assert [r["p"] for r in entry["rows"]] == pytest.approx(raw)
+    assert [r["p_holm"] for r in entry["rows"]] == pytest.approx(stats.holm(raw))
+    assert [r["ahead"] for r in entry["rows"]] == [True, True, False, False] and entry["ahead_on"] == ["A"]
+    # a pair's probability of improvement in the other order is flipped
+    poi = aggregate.with_improvement([entry], [{"x": "x", "y": "z", "value": 0.2, "low": 0.1, "high": 0.4},
+                                               {"x": "z", "y": "y", "value": 0.7, "low": 0.55, "high": 0.9}])
+    assert poi[0]["improvement"]["x"] == pytest.approx({"value": 0.8, "low": 0.6, "high": 0.9})
+    assert poi[0]["improvement"]["y"] == {"value": 0.7, "low": 0.55, "high": 0.9}
+    text = "\n".join(aggregate._ahead_markdown(poi[0]))
+    assert "Ahead of every baseline on: A." in text and "**no**" in text  # one task of the two
+    assert "| A | x | 10 |" in text and "| ahead |" in text and "| inconclusive |" in text
+    assert aggregate.ahead_of_baselines(records, ["A"], ["z", "x"], []) == []
+
+
+def test_the_command_writes_each_candidates_tests(tmp_path, monkeypatch):
+    for name, reps in (("REPS", 200), ("PAIR_REPS", 100), ("PROFILE_REPS", 100)):
+        monkeypatch.setattr(aggregate, name, reps)
+    records, _ = _ten_seed_records(tmp_path / "records")
+    (tmp_path / "ref.json").write_text(json.dumps(REFERENCE))
+    page = tmp_path / "agg.md"
+    page.write_text("# Title\n")
+    assert aggregate_cli.main(["--envs", "A", "B", "--methods", "z", "x", "y", "--baselines", "x", "y", "--records",
+                               str(records), "--reference", str(tmp_path / "ref.json"), "--page", str(page)]) == 0
+    text = page.read_text()
+    assert "--baselines x y" in text and "z against the baselines" in text and "P(z > x)" in text
+    saved = json.loads((tmp_path / "agg" / "aggregate.json").read_text())
+    assert [e["method"] for e in saved["ahead"]] == ["z"] and saved["ahead"][0]["ahead_on"] == ["A"]
+
+
+def test_too_few_common_seeds_or_a_baseline_not_compared_exit_2(tmp_path, capsys):
+    records = _records(tmp_path / "records")  # x and y share 3 seeds on each task
+    (tmp_path / "ref.json").write_text(json.dumps(REFERENCE))
+    page = tmp_path / "agg.md"
+    page.write_text("# Title\n")
+    common = ["--envs", "A", "B", "--records", str(records), "--reference", str(tmp_path / "ref.json"),
+              "--page", str(page)]
+    for argv, message in [(["--methods", "x", "y", "--baselines", "y"], "A: x and y share 3 seed(s)"),
+                          (["--methods", "x", "y", "--baselines", "ppo"], "--baselines ppo: not among --methods")]:
+        with pytest.raises(SystemExit) as exc:
+            aggregate_cli.main(common + argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agg.md", "records", "ref.json"]
+    assert page.read_text() == "# Title\n"

@@ -54,6 +54,23 @@ def test_medians_parts_and_projection():
     assert "(code 0123456+dirty)" in text and "(speed/bench_train-Hopper-v5.json)" in text
 
 
+def test_varying_the_method_takes_each_methods_own_defaults():
+    """``--vary method=ppo,acgn2``: each a run of that method as ``train`` would make it (its env
+    defaults: ACGN2's actor step and damping, PPO's clip), not the first method's with another name."""
+    from sottac_jax.defaults import default_config
+
+    built = bench_train.varied_configs("Hopper-v5", "trpo", "method", ["ppo", "acgn2"], seeds=(1, 2))
+    assert built == [default_config("Hopper-v5", m, seeds=(1, 2)).validate() for m in ("ppo", "acgn2")]
+    assert built[0].actor_lr != built[1].actor_lr
+    other = bench_train.varied_configs("Hopper-v5", "trpo", "curvature_subsample", [1, 5])
+    assert [c.method for c in other] == ["trpo", "trpo"] and [c.curvature_subsample for c in other] == [1, 5]
+    record = _record([_run("native", 10.0, 10_000)])
+    record["configs"] = {label: {**record["configs"]["native"], "method": m}
+                         for label, m in (("method=ppo", "ppo"), ("method=acgn2", "acgn2"))}
+    record["runs"] = [{**_run("native", 10.0, 10_000), "physics": label} for label in record["configs"]]
+    assert "Hopper-v5 / ppo / acgn2, 5 seeds" in bench_train.page_markdown(record, "r.json")
+
+
 def test_write_page_replaces_only_its_block(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     record = tmp_path / "rec.json"

@@ -8,6 +8,8 @@ record has; rliable gives its IQM, mean and median with stratified-bootstrap int
 resampled within each task), the probability of improvement of each pair with its interval, and
 the performance profile (the fraction of runs above each normalised score τ, with its band).
 The bootstraps are seeded (``SEED``, ``_seeded``), so a page is the same each time it is written.
+Each method that is not a baseline is then tested against each baseline task by task
+(``ahead_of_baselines``: the project's one-sided Mann–Whitney rule, Holm over tasks × baselines).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sottac_jax import envs
+from sottac_jax import envs, stats
 
 SEED = 0
 REPS = 20_000  # the aggregates' bootstrap
@@ -158,6 +160,51 @@ def aggregates(scores: Scores) -> dict:
             "improvement": improvement, "taus": taus.tolist(), "profiles": profiles}
 
 
+def ahead_of_baselines(records: Path, tasks, methods, baselines) -> list[dict]:
+    """Each candidate (a method of ``methods`` not in ``baselines``) against each baseline on each task,
+    by the project's verdict rule (``claims.greater``: one-sided Mann–Whitney of the final returns on the
+    seeds both records have), the p values Holm-adjusted over the candidate's family of tasks ×
+    baselines. A candidate is ahead on a task when it is ahead of every baseline there (adjusted p <
+    ``claims.ALPHA``). One entry per candidate (``ValueError`` where a pair shares too few seeds)."""
+    from sottac_jax.analysis import claims
+
+    out = []
+    for x in (m for m in methods if baselines and m not in baselines):
+        rows = []
+        for t in tasks:
+            mine = load_finals(records, t, x)
+            for b in baselines:
+                theirs = load_finals(records, t, b)
+                common = sorted(set(mine) & set(theirs))
+                if len(common) < claims.MIN_SEEDS:
+                    raise ValueError(f"{t}: {x} and {b} share {len(common)} seed(s); a one-sided test needs "
+                                     f"at least {claims.MIN_SEEDS}")
+                test = claims.greater(np.array([mine[s] for s in common]), np.array([theirs[s] for s in common]))
+                rows.append({"task": t, "baseline": b, "seeds": len(common), **test})
+        for row, adjusted in zip(rows, stats.holm([r["p"] for r in rows])):
+            row["p_holm"] = adjusted
+            row["ahead"] = adjusted < claims.ALPHA
+        ahead = [t for t in tasks if all(r["ahead"] for r in rows if r["task"] == t)]
+        out.append({"method": x, "baselines": list(baselines), "rows": rows, "ahead_on": ahead,
+                    "min_seeds": min(r["seeds"] for r in rows)})
+    return out
+
+
+def with_improvement(entries: list[dict], improvement: list[dict]) -> list[dict]:
+    """``ahead_of_baselines``' entries with each candidate's probability of improvement over each of
+    its baselines across the tasks, from ``aggregates``' pairs (one order of each: P(Y > X) = 1 − P(X > Y))."""
+    out = []
+    for e in entries:
+        poi = {}
+        for p in improvement:
+            if p["x"] == e["method"] and p["y"] in e["baselines"]:
+                poi[p["y"]] = {k: p[k] for k in ("value", "low", "high")}
+            elif p["y"] == e["method"] and p["x"] in e["baselines"]:
+                poi[p["x"]] = {"value": 1 - p["value"], "low": 1 - p["high"], "high": 1 - p["low"]}
+        out.append({**e, "improvement": poi})
+    return out
+
+
 def plot_profiles(path: Path, result: dict):
     """The performance profiles: the fraction of runs with a normalised score above τ, with their bands."""
     import matplotlib
@@ -215,4 +262,35 @@ def markdown(result: dict, scores: Scores, reference: dict, figure: str) -> str:
         verdict = "yes" if p["low"] > 0.5 else ("no, below" if p["high"] < 0.5 else "inconclusive")
         lines.append(f"| {p['x']} | {p['y']} | {_interval(p)} | {verdict} |")
     lines += ["", f"![performance profiles]({figure})", ""]
+    for entry in result.get("ahead", []):
+        lines += _ahead_markdown(entry)
     return "\n".join(lines)
+
+
+TARGET_TASKS, TARGET_SEEDS, TARGET_OVER = 2, 10, "ppo"  # issue 38's target, read by _ahead_markdown
+
+
+def _ahead_markdown(entry: dict) -> list[str]:
+    """One candidate's tests against the baselines, and the target: ahead of every baseline on
+    ``TARGET_TASKS`` tasks, on ≥ ``TARGET_SEEDS`` seeds, with its probability of improvement over
+    ``TARGET_OVER`` above 0.5 (its interval's low end)."""
+    x = entry["method"]
+    lines = [f"{x} against the baselines, task by task: one-sided Mann–Whitney ({x} > baseline) on the seeds "
+             "both records have, p Holm-adjusted over the tasks × baselines; ahead where the adjusted p is "
+             "below 0.05, behind where the test the other way gives p < 0.05.", "",
+             "| task | baseline | seeds | mean " + x + " | mean baseline | p | p (Holm) | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in entry["rows"]:
+        verdict = "ahead" if r["ahead"] else ("behind" if r["p_reverse"] < 0.05 else "inconclusive")
+        lines.append(f"| {r['task']} | {r['baseline']} | {r['seeds']} | {r['mean_a']:,.1f} | {r['mean_b']:,.1f} | "
+                     f"{r['p']:.3g} | {r['p_holm']:.3g} | {verdict} |")
+    poi = "; ".join(f"P({x} > {b}) {_interval(p)}" for b, p in entry["improvement"].items())
+    ahead = ", ".join(entry["ahead_on"]) or "none"
+    over = entry["improvement"].get(TARGET_OVER)
+    met = (len(entry["ahead_on"]) >= TARGET_TASKS and entry["min_seeds"] >= TARGET_SEEDS and over is not None
+           and over["low"] > 0.5)
+    lines += ["", f"Ahead of every baseline on: {ahead}. {poi + '. ' if poi else ''}"
+              f"Ahead on {TARGET_TASKS} tasks or more, on ≥ {TARGET_SEEDS} seeds, with P({x} > {TARGET_OVER})'s "
+              f"interval above 0.5: **{'yes' if met else 'no'}** (fewest seeds in a test: {entry['min_seeds']}).",
+              ""]
+    return lines
