@@ -267,13 +267,16 @@ def markdown(result: dict, scores: Scores, reference: dict, figure: str) -> str:
     return "\n".join(lines)
 
 
-TARGET_TASKS, TARGET_SEEDS, TARGET_OVER = 2, 10, "ppo"  # issue 38's target, read by _ahead_markdown
+# The second-order target the page reads: ahead of every baseline on two tasks, ten seeds, P(> PPO) > 0.5.
+TARGET_TASKS, TARGET_SEEDS, TARGET_OVER = 2, 10, "ppo"
 
 
 def _ahead_markdown(entry: dict) -> list[str]:
     """One candidate's tests against the baselines, and the target: ahead of every baseline on
     ``TARGET_TASKS`` tasks, on ≥ ``TARGET_SEEDS`` seeds, with its probability of improvement over
     ``TARGET_OVER`` above 0.5 (its interval's low end)."""
+    from sottac_jax.analysis.claims import ALPHA
+
     x = entry["method"]
     lines = [f"{x} against the baselines, task by task: one-sided Mann–Whitney ({x} > baseline) on the seeds "
              "both records have, p Holm-adjusted over the tasks × baselines; ahead where the adjusted p is "
@@ -281,7 +284,7 @@ def _ahead_markdown(entry: dict) -> list[str]:
              "| task | baseline | seeds | mean " + x + " | mean baseline | p | p (Holm) | verdict |",
              "|---|---|---|---|---|---|---|---|"]
     for r in entry["rows"]:
-        verdict = "ahead" if r["ahead"] else ("behind" if r["p_reverse"] < 0.05 else "inconclusive")
+        verdict = "ahead" if r["ahead"] else ("behind" if r["p_reverse"] < ALPHA else "inconclusive")
         lines.append(f"| {r['task']} | {r['baseline']} | {r['seeds']} | {r['mean_a']:,.1f} | {r['mean_b']:,.1f} | "
                      f"{r['p']:.3g} | {r['p_holm']:.3g} | {verdict} |")
     poi = "; ".join(f"P({x} > {b}) {_interval(p)}" for b, p in entry["improvement"].items())
