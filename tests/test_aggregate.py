@@ -138,11 +138,22 @@ def test_a_candidate_is_ahead_where_holms_adjusted_one_sided_tests_say_so(tmp_pa
     assert [r["p"] for r in entry["rows"]] == pytest.approx(raw)
     assert [r["p_holm"] for r in entry["rows"]] == pytest.approx(stats.holm(raw))
     assert [r["ahead"] for r in entry["rows"]] == [True, True, False, False] and entry["ahead_on"] == ["A"]
+    assert [r["verdict"] for r in entry["rows"]] == ["ahead", "ahead", "inconclusive", "inconclusive"]
     # a pair's probability of improvement in the other order is flipped
     poi = aggregate.with_improvement([entry], [{"x": "x", "y": "z", "value": 0.2, "low": 0.1, "high": 0.4},
                                                {"x": "z", "y": "y", "value": 0.7, "low": 0.55, "high": 0.9}])
     assert poi[0]["improvement"]["x"] == pytest.approx({"value": 0.8, "low": 0.6, "high": 0.9})
     assert poi[0]["improvement"]["y"] == {"value": 0.7, "low": 0.55, "high": 0.9}
+    assert poi[0]["target_met"] is False  # ahead on one task of the two
+    met = aggregate.with_improvement([{**entry, "ahead_on": ["A", "B"]}],
+                                     [{"x": "z", "y": "ppo", "value": 0.7, "low": 0.55, "high": 0.9}])[0]
+    assert met["target_met"] is False  # P(z > ppo) needs ppo among the baselines
+    met = aggregate.with_improvement([{**entry, "ahead_on": ["A", "B"], "baselines": ["x", "ppo"]}],
+                                     [{"x": "z", "y": "ppo", "value": 0.7, "low": 0.55, "high": 0.9}])[0]
+    assert met["target_met"] is True
+    assert aggregate.with_improvement([{**entry, "ahead_on": ["A", "B"], "baselines": ["ppo"], "min_seeds": 9}],
+                                      [{"x": "z", "y": "ppo", "value": 0.7, "low": 0.55, "high": 0.9}])[0][
+        "target_met"] is False  # fewer than ten seeds
     text = "\n".join(aggregate._ahead_markdown(poi[0]))
     assert "Ahead of every baseline on: A." in text and "**no**" in text  # one task of the two
     assert "| A | x | 10 |" in text and "| ahead |" in text and "| inconclusive |" in text

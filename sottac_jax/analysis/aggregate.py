@@ -29,6 +29,9 @@ REPS = 20_000  # the aggregates' bootstrap
 PAIR_REPS = 2_000  # the probabilities of improvement's (each resample compares every run with every run)
 PROFILE_REPS = 2_000
 CONFIDENCE = 0.95
+# The second-order target (``with_improvement``): ahead of every baseline on two tasks, every test on
+# ten seeds or more, the probability of improvement over PPO above 0.5 (its interval's low end).
+TARGET_TASKS, TARGET_SEEDS, TARGET_OVER = 2, 10, "ppo"
 
 # The best published final return at 1 M steps under an honest protocol (final or last-100-episode
 # returns over seeds; ../shared/DESIGN.md), and where it is from. Theirs are older versions of the
@@ -184,6 +187,9 @@ def ahead_of_baselines(records: Path, tasks, methods, baselines) -> list[dict]:
         for row, adjusted in zip(rows, stats.holm([r["p"] for r in rows])):
             row["p_holm"] = adjusted
             row["ahead"] = adjusted < claims.ALPHA
+            # (in place of claims' verdict on the raw p: this one is Holm's)
+            row["verdict"] = "ahead" if row["ahead"] else ("behind" if row["p_reverse"] < claims.ALPHA
+                                                           else "inconclusive")
         ahead = [t for t in tasks if all(r["ahead"] for r in rows if r["task"] == t)]
         out.append({"method": x, "baselines": list(baselines), "rows": rows, "ahead_on": ahead,
                     "min_seeds": min(r["seeds"] for r in rows)})
@@ -192,7 +198,8 @@ def ahead_of_baselines(records: Path, tasks, methods, baselines) -> list[dict]:
 
 def with_improvement(entries: list[dict], improvement: list[dict]) -> list[dict]:
     """``ahead_of_baselines``' entries with each candidate's probability of improvement over each of
-    its baselines across the tasks, from ``aggregates``' pairs (one order of each: P(Y > X) = 1 − P(X > Y))."""
+    its baselines across the tasks, from ``aggregates``' pairs (one order of each: P(Y > X) = 1 − P(X > Y)),
+    and whether it meets the target (``TARGET_*``)."""
     out = []
     for e in entries:
         poi = {}
@@ -201,7 +208,10 @@ def with_improvement(entries: list[dict], improvement: list[dict]) -> list[dict]
                 poi[p["y"]] = {k: p[k] for k in ("value", "low", "high")}
             elif p["y"] == e["method"] and p["x"] in e["baselines"]:
                 poi[p["x"]] = {"value": 1 - p["value"], "low": 1 - p["high"], "high": 1 - p["low"]}
-        out.append({**e, "improvement": poi})
+        over = poi.get(TARGET_OVER)
+        met = (len(e["ahead_on"]) >= TARGET_TASKS and e["min_seeds"] >= TARGET_SEEDS and over is not None
+               and over["low"] > 0.5)
+        out.append({**e, "improvement": poi, "target_met": met})
     return out
 
 
@@ -267,16 +277,8 @@ def markdown(result: dict, scores: Scores, reference: dict, figure: str) -> str:
     return "\n".join(lines)
 
 
-# The second-order target the page reads: ahead of every baseline on two tasks, ten seeds, P(> PPO) > 0.5.
-TARGET_TASKS, TARGET_SEEDS, TARGET_OVER = 2, 10, "ppo"
-
-
 def _ahead_markdown(entry: dict) -> list[str]:
-    """One candidate's tests against the baselines, and the target: ahead of every baseline on
-    ``TARGET_TASKS`` tasks, on ≥ ``TARGET_SEEDS`` seeds, with its probability of improvement over
-    ``TARGET_OVER`` above 0.5 (its interval's low end)."""
-    from sottac_jax.analysis.claims import ALPHA
-
+    """One candidate's tests against the baselines (``with_improvement``'s entry), and the target."""
     x = entry["method"]
     lines = [f"{x} against the baselines, task by task: one-sided Mann–Whitney ({x} > baseline) on the seeds "
              "both records have, p Holm-adjusted over the tasks × baselines; ahead where the adjusted p is "
@@ -284,16 +286,12 @@ def _ahead_markdown(entry: dict) -> list[str]:
              "| task | baseline | seeds | mean " + x + " | mean baseline | p | p (Holm) | verdict |",
              "|---|---|---|---|---|---|---|---|"]
     for r in entry["rows"]:
-        verdict = "ahead" if r["ahead"] else ("behind" if r["p_reverse"] < ALPHA else "inconclusive")
         lines.append(f"| {r['task']} | {r['baseline']} | {r['seeds']} | {r['mean_a']:,.1f} | {r['mean_b']:,.1f} | "
-                     f"{r['p']:.3g} | {r['p_holm']:.3g} | {verdict} |")
+                     f"{r['p']:.3g} | {r['p_holm']:.3g} | {r['verdict']} |")
     poi = "; ".join(f"P({x} > {b}) {_interval(p)}" for b, p in entry["improvement"].items())
     ahead = ", ".join(entry["ahead_on"]) or "none"
-    over = entry["improvement"].get(TARGET_OVER)
-    met = (len(entry["ahead_on"]) >= TARGET_TASKS and entry["min_seeds"] >= TARGET_SEEDS and over is not None
-           and over["low"] > 0.5)
     lines += ["", f"Ahead of every baseline on: {ahead}. {poi + '. ' if poi else ''}"
               f"Ahead on {TARGET_TASKS} tasks or more, on ≥ {TARGET_SEEDS} seeds, with P({x} > {TARGET_OVER})'s "
-              f"interval above 0.5: **{'yes' if met else 'no'}** (fewest seeds in a test: {entry['min_seeds']}).",
+              f"interval above 0.5: **{'yes' if entry['target_met'] else 'no'}** (fewest seeds in a test: {entry['min_seeds']}).",
               ""]
     return lines
