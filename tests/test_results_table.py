@@ -225,3 +225,59 @@ def test_the_committed_cartpole_runs_are_at_todays_defaults():
     rows = [results_table.read_run(d) for d in runs]
     assert sorted(r.method for r in rows) == ["acgn1", "acgn2", "npg", "ppo", "trpo", "vanilla"]
     assert all(r.not_default == () and r.seeds == (42, 100, 2026, 777, 1234) for r in rows)
+
+
+def test_a_kept_record_has_the_runs_learning_curve_and_the_page_draws_it(run_dir, tmp_path, capsys):
+    """``--save-record`` keeps summary.json and config.json byte for byte and a curve.csv whose points
+    are the run's periodic evaluations (metrics.csv's rows with one) at the chunk's wall-clock
+    (timing.csv); ``--curves`` draws it and links it under the table, naming a record without one."""
+    import csv
+
+    from sottac_jax.analysis import curves
+
+    record = tmp_path / "records" / "vanilla"
+    assert command.main(["--save-record", str(run_dir), str(record)]) == 0
+    for name in results_table.RECORD_FILES:
+        assert (record / name).read_bytes() == (run_dir / name).read_bytes()
+    with open(run_dir / "metrics.csv", newline="") as f:
+        evals = [r for r in csv.DictReader(f) if r["eval_return"] != ""]
+    with open(run_dir / "timing.csv", newline="") as f:
+        wall = {int(r["env_steps"]): float(r["wall_s"]) for r in csv.DictReader(f)}
+    with open(record / curves.CURVE_FILE, newline="") as f:
+        kept = list(csv.DictReader(f))
+    assert evals and len(kept) == len(evals)
+    for k, m in zip(kept, evals):
+        assert (int(k["seed"]), int(k["env_steps"])) == (int(m["seed"]), int(m["env_steps"]))
+        assert float(k["eval_return"]) == float(m["eval_return"]) and float(k["train_return"]) == float(m["mean_return"])
+        assert float(k["wall_s"]) == wall[int(m["env_steps"])]
+    c = curves.read_curve(record)
+    assert c.seeds == (1, 2, 3, 4, 5) and c.eval_return.shape == (5, len(evals) // 5)
+    np.testing.assert_array_equal(c.eval_return[1], [float(m["eval_return"]) for m in evals if m["seed"] == "2"])
+
+    bare = tmp_path / "records" / "bare"  # a record kept before records kept curves
+    bare.mkdir()
+    for name in results_table.RECORD_FILES:
+        (bare / name).write_bytes((run_dir / name).read_bytes())
+    page, figure = tmp_path / "cartpole.md", tmp_path / "curves" / "cartpole.png"
+    figure.parent.mkdir()
+    page.write_text("# CartPole\n")
+    assert command.main([str(record), str(bare), "--out", str(page), "--curves", str(figure)]) == 0
+    text = page.read_text()
+    assert figure.stat().st_size > 0 and "](curves/cartpole.png)" in text
+    assert f"--out {page} --curves {figure} -->" in text and "Not drawn: vanilla (a record kept before" in text
+    assert command.main([str(record), str(bare), "--out", str(page), "--curves", str(figure), "--check"]) == 0
+    figure.unlink()  # the figure is part of the page: gone, the page is stale
+    assert command.main([str(record), str(bare), "--out", str(page), "--curves", str(figure), "--check"]) == 1
+
+    before = page.read_text()
+    with pytest.raises(SystemExit) as exit_info:  # no record has a curve: nothing to draw, nothing written
+        command.main([str(bare), "--out", str(page), "--curves", str(figure)])
+    assert exit_info.value.code == 2 and "--save-record" in capsys.readouterr().err
+    assert page.read_text() == before and not figure.exists()
+    for bad in (["--save-record", str(tmp_path / "nowhere"), str(tmp_path / "r")],   # not a run folder
+                [str(record), "--curves", str(figure)],                               # no --out
+                [str(record), "--out", str(page), "--curves", str(tmp_path / "c.svg")]):  # not a .png
+        with pytest.raises(SystemExit) as exit_info:
+            command.main(bad)
+        assert exit_info.value.code == 2, bad
+    assert not (tmp_path / "r").exists()

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from sottac_jax import envs, stats
+from sottac_jax.analysis.curves import mean_band
 from sottac_jax.analysis.phases import phase_seconds
 from sottac_jax.config import TrainConfig
 from sottac_jax.runs import run_folder
@@ -226,20 +227,6 @@ def curve(run: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     chunk_end = {int(t["env_steps"]): t["wall_s"] for t in run["timing"]}
     wall = np.interp(steps, sorted(chunk_end), [chunk_end[s] for s in sorted(chunk_end)]) if chunk_end else steps * 0.0
     return steps, wall, ret
-
-
-def mean_band(ret: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over seeds (axis 0) and its 95 % percentile-bootstrap band, per iteration."""
-    from scipy import stats as sps  # heavy: imported where a band is drawn, as in sottac_jax.stats
-
-    mean = ret.mean(0)
-    if ret.shape[0] < 2:
-        return mean, mean, mean
-    res = sps.bootstrap((ret,), np.mean, axis=0, confidence_level=stats.CONFIDENCE, n_resamples=2000,
-                        method="percentile", rng=np.random.default_rng(stats.BOOTSTRAP_SEED))
-    low = np.where(np.isfinite(res.confidence_interval.low), res.confidence_interval.low, mean)
-    high = np.where(np.isfinite(res.confidence_interval.high), res.confidence_interval.high, mean)
-    return mean, low, high
 
 
 def plot_learning_curves(path: Path, result: dict, runs: dict[str, dict], axes=None):

@@ -26,7 +26,9 @@ from pathlib import Path
 
 from sottac_jax import stats
 from sottac_jax.actors.methods import METHODS
+from sottac_jax.analysis import curves
 from sottac_jax.defaults import default_config
+from sottac_jax.runs import run_folder as run_folder_files
 from sottac_jax.runs.run_record import ResumeError, load_run
 
 # Below 4 seeds the 25 %-trimmed mean trims nothing (it is the mean), at 4 it
@@ -290,7 +292,7 @@ def page_rows(page) -> list[Row]:
     return runs + not_run(runs, recorded)
 
 
-RECORD_FILES = ("summary.json", "config.json")  # what a run record keeps of a run folder
+RECORD_FILES = ("summary.json", "config.json")  # what a run record keeps of a run folder, with its curve
 
 
 def measure_commands(page, work_dir) -> list[tuple[Path, list[str], Path]]:
@@ -306,9 +308,43 @@ def measure_commands(page, work_dir) -> list[tuple[Path, list[str], Path]]:
 
 
 def copy_record(run_folder, record) -> None:
-    """A run folder's ``RECORD_FILES`` over a run record's."""
+    """A run folder's ``RECORD_FILES`` over a run record's (made where it is not), and its learning
+    curve (``curves.CURVE_FILE``); ``ValueError``, before anything is written, unless the folder
+    holds a complete train run."""
+    read_run(run_folder)  # a complete train run, or ValueError
+    rows = curves.curve_rows(run_folder)
+    record = Path(record)
+    record.mkdir(parents=True, exist_ok=True)
     for name in RECORD_FILES:
-        (Path(record) / name).write_bytes((Path(run_folder) / name).read_bytes())
+        (record / name).write_bytes((Path(run_folder) / name).read_bytes())
+    run_folder_files.write_text(record / curves.CURVE_FILE, run_folder_files.csv_text(curves.COLUMNS, rows))
+
+
+def curves_markdown(records: list, rows: list[Row], figure, page) -> str:
+    """The page's figure of its records' learning curves (``figure``, linked relative to ``page``)
+    and what it shows; the records without a curve named. ``figure`` is not written here."""
+    drawn = [r.method for d, r in zip(records, rows) if (Path(d) / curves.CURVE_FILE).is_file()]
+    missing = [r.method for d, r in zip(records, rows) if not (Path(d) / curves.CURVE_FILE).is_file()]
+    link = os.path.relpath(Path(figure).resolve(), Path(page).resolve().parent)
+    text = (f"\n![learning curves: {', '.join(drawn) or 'none'}]({link})\n\n"
+            "Learning curves: the periodic evaluations' return (fresh episodes, sampled actions) against env "
+            "steps and against each run's own wall-clock (all its seeds together, as it ran: a run beside "
+            "other jobs is slower; the speed page has each method's cost measured alone), mean and 95 % "
+            "bootstrap band over seeds.")
+    if missing:
+        text += f" Not drawn: {', '.join(missing)} (a record kept before records kept their curves)."
+    return text + "\n"
+
+
+def write_curves_figure(records: list, rows: list[Row], figure) -> None:
+    """``curves_markdown``'s figure: each record's curve, labelled by its row's method."""
+    drawn = [(r.method, curves.read_curve(d)) for d, r in zip(records, rows)]
+    drawn = [(m, c) for m, c in drawn if c is not None]
+    if not drawn:
+        raise ValueError(f"none of {', '.join(map(str, records))} has a learning curve ({curves.CURVE_FILE}): "
+                         "keep each again from its run folder with --save-record, or leave --curves out")
+    env = rows[0].env
+    curves.plot_curves(figure, drawn, f"{env}: evaluation return, mean and 95 % bootstrap band over seeds")
 
 
 def _budget(steps: int) -> str:
