@@ -466,3 +466,32 @@ def test_the_streamed_metrics_hold_every_row_once_through_interrupts_and_resumes
     # The last resume started from chunk 6: its first look saw chunk 7's rows once, not the dead process's too.
     assert looked == [1, 2, 3, 3, 4, 5, 6, 6, 7, 8, 8, 7, 8, 9, 10, 11, 12]
     _assert_same_run(run, normalized_reference)
+
+
+@pytest.mark.parametrize("env", ["cartpole", "Hopper-v5"])
+def test_evaluating_more_or_less_often_changes_nothing_in_training(env, tmp_path):
+    """The evaluations play their own envs from their own keys with the state as it is: a run that
+    evaluates after every chunk and one that evaluates only at its end train the same lanes bit for
+    bit (every training column of metrics.csv) to the same final evaluation. CartPole in one scanned
+    program with normalised observations; Hopper-v5 on native physics, its envs stepped in C between
+    the programs. So a study's trials may skip their periodic evaluations without changing a result."""
+    import csv
+
+    from sottac_jax.defaults import default_config
+    from sottac_jax.runs.run import run_experiment
+
+    fields = dict(NORMALIZED, total_steps=6 * 256, **({"physics": "native"} if env != "cartpole" else {}))
+    often, once = tmp_path / "often", tmp_path / "once"
+    run_experiment(default_config(env, "npg", **dict(fields, eval_every=1)), often, progress=False)
+    run_experiment(default_config(env, "npg", **dict(fields, eval_every=1000)), once, progress=False)
+
+    def rows(run):
+        with open(run / "metrics.csv", newline="") as f:
+            return list(csv.DictReader(f))
+    a, b = rows(often), rows(once)
+    assert len(a) == len(b) == 2 * 6 * 2  # seeds x chunks x iterations
+    assert sum(r["eval_return"] != "" for r in a) == 2 * 6 and sum(r["eval_return"] != "" for r in b) == 2
+    evals = {"eval_return", "eval_greedy_return"}
+    for ra, rb in zip(a, b):
+        assert {k: v for k, v in ra.items() if k not in evals} == {k: v for k, v in rb.items() if k not in evals}
+    assert [s["final_return"] for s in _summary(often)["seeds"]] == [s["final_return"] for s in _summary(once)["seeds"]]
