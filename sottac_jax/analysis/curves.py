@@ -61,10 +61,10 @@ def curve_rows(folder) -> list[dict]:
     return out
 
 
-def write_curve(folder, record) -> Path:
-    """``record/curve.csv`` from the run folder ``folder`` (``curve_rows``)."""
+def write_curve(record, rows: list[dict]) -> Path:
+    """``record/curve.csv`` of ``curve_rows``' ``rows``."""
     path = Path(record) / CURVE_FILE
-    run_folder.write_text(path, run_folder.csv_text(COLUMNS, curve_rows(folder)))
+    run_folder.write_text(path, run_folder.csv_text(COLUMNS, rows))
     return path
 
 

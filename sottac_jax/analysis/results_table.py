@@ -28,7 +28,6 @@ from sottac_jax import stats
 from sottac_jax.actors.methods import METHODS
 from sottac_jax.analysis import curves
 from sottac_jax.defaults import default_config
-from sottac_jax.runs import run_folder as run_folder_files
 from sottac_jax.runs.run_record import ResumeError, load_run
 
 # Below 4 seeds the 25 %-trimmed mean trims nothing (it is the mean), at 4 it
@@ -317,7 +316,7 @@ def copy_record(run_folder, record) -> None:
     record.mkdir(parents=True, exist_ok=True)
     for name in RECORD_FILES:
         (record / name).write_bytes((Path(run_folder) / name).read_bytes())
-    run_folder_files.write_text(record / curves.CURVE_FILE, run_folder_files.csv_text(curves.COLUMNS, rows))
+    curves.write_curve(record, rows)
 
 
 def curves_markdown(records: list, rows: list[Row], figure, page) -> str:
