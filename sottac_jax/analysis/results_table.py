@@ -328,8 +328,8 @@ def curves_markdown(records: list, rows: list[Row], figure, page) -> str:
     text = (f"\n![learning curves: {', '.join(drawn) or 'none'}]({link})\n\n"
             "Learning curves: the periodic evaluations' return (fresh episodes, sampled actions) against env "
             "steps and against each run's own wall-clock (all its seeds together, as it ran: a run beside "
-            "other jobs is slower; the speed page has each method's cost measured alone), mean and 95 % "
-            "bootstrap band over seeds.")
+            "other jobs, or stopped a while, is slower there, as the notes below a page's table say; the "
+            "speed page has each method's cost measured alone), mean and 95 % bootstrap band over seeds.")
     if missing:
         text += f" Not drawn: {', '.join(missing)} (a record kept before records kept their curves)."
     return text + "\n"
