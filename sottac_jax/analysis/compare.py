@@ -23,7 +23,6 @@ and writes:
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 from pathlib import Path
@@ -94,13 +93,10 @@ def run_comparison(configs: dict[str, TrainConfig], out_dir: str | os.PathLike, 
 
 def load_method(folder: Path) -> dict:
     """A run folder's summary, metrics rows (floats) and timing rows."""
-    def read(name):
-        with open(folder / name, newline="") as f:
-            return [{k: (float(v) if v != "" else None) for k, v in row.items()} for row in csv.DictReader(f)]
-
     config, _ = load_run(folder)
-    return {"config": config, "summary": run_folder.read_summary(folder), "rows": read("metrics.csv"),
-            "timing": read("timing.csv")}
+    return {"config": config, "summary": run_folder.read_summary(folder),
+            "rows": run_folder.read_csv_numbers(folder / "metrics.csv"),
+            "timing": run_folder.read_csv_numbers(folder / "timing.csv")}
 
 
 def _finals(run: dict) -> np.ndarray:

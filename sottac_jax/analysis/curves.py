@@ -12,7 +12,6 @@ mean over seeds and its 95 % percentile-bootstrap band (scipy's).
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import NamedTuple
 
@@ -34,11 +33,6 @@ class Curve(NamedTuple):
     eval_return: np.ndarray  # [seeds, n] the evaluation's return, sampled actions
 
 
-def _read_csv(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def curve_rows(folder) -> list[dict]:
     """``curve.csv``'s rows of a run folder (``metrics.csv`` and ``timing.csv``): one per seed per
     periodic evaluation, in the seeds' and the evaluations' order; ``ValueError`` where the folder
@@ -47,17 +41,16 @@ def curve_rows(folder) -> list[dict]:
     missing = [n for n in ("metrics.csv", "timing.csv") if not (folder / n).is_file()]
     if missing:
         raise ValueError(f"{folder}: no {' or '.join(missing)}: not a train run folder")
-    wall = {int(float(t["env_steps"])): float(t["wall_s"]) for t in _read_csv(folder / "timing.csv")}
+    wall = {int(t["env_steps"]): t["wall_s"] for t in run_folder.read_csv_numbers(folder / "timing.csv")}
     out = []
-    for r in _read_csv(folder / "metrics.csv"):
-        if r["eval_return"] == "":
+    for r in run_folder.read_csv_numbers(folder / "metrics.csv"):
+        if r["eval_return"] is None:
             continue
-        steps = int(float(r["env_steps"]))
+        steps = int(r["env_steps"])
         if steps not in wall:
             raise ValueError(f"{folder}: the evaluation at {steps:,} env steps has no timing.csv row")
-        out.append({"seed": int(float(r["seed"])), "env_steps": steps, "wall_s": wall[steps],
-                    "train_return": float(r["mean_return"]), "eval_return": float(r["eval_return"]),
-                    "eval_greedy_return": float(r["eval_greedy_return"]) if r["eval_greedy_return"] else None})
+        out.append({"seed": int(r["seed"]), "env_steps": steps, "wall_s": wall[steps], "train_return": r["mean_return"],
+                    "eval_return": r["eval_return"], "eval_greedy_return": r["eval_greedy_return"]})
     return out
 
 
@@ -74,13 +67,13 @@ def read_curve(record) -> Curve | None:
     path = Path(record) / CURVE_FILE
     if not path.is_file():
         return None
-    rows = _read_csv(path)
+    rows = run_folder.read_csv_numbers(path)
     seeds = tuple(dict.fromkeys(int(r["seed"]) for r in rows))
-    own = [[r for r in rows if int(r["seed"]) == s] for s in seeds]
+    own = [[r for r in rows if r["seed"] == s] for s in seeds]
     n = min((len(o) for o in own), default=0)
     first = own[0][:n] if own else []
-    return Curve(seeds, np.array([int(r["env_steps"]) for r in first]), np.array([float(r["wall_s"]) for r in first]),
-                 np.array([[float(r["eval_return"]) for r in o[:n]] for o in own]).reshape(len(seeds), n))
+    return Curve(seeds, np.array([int(r["env_steps"]) for r in first]), np.array([r["wall_s"] for r in first]),
+                 np.array([[r["eval_return"] for r in o[:n]] for o in own]).reshape(len(seeds), n))
 
 
 def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

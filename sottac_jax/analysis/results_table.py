@@ -322,8 +322,8 @@ def copy_record(run_folder, record) -> None:
 def curves_markdown(records: list, rows: list[Row], figure, page) -> str:
     """The page's figure of its records' learning curves (``figure``, linked relative to ``page``)
     and what it shows; the records without a curve named. ``figure`` is not written here."""
-    drawn = [r.method for d, r in zip(records, rows) if (Path(d) / curves.CURVE_FILE).is_file()]
-    missing = [r.method for d, r in zip(records, rows) if not (Path(d) / curves.CURVE_FILE).is_file()]
+    kept = [(r.method, (Path(d) / curves.CURVE_FILE).is_file()) for d, r in zip(records, rows)]
+    drawn, missing = [m for m, k in kept if k], [m for m, k in kept if not k]
     link = os.path.relpath(Path(figure).resolve(), Path(page).resolve().parent)
     text = (f"\n![learning curves: {', '.join(drawn) or 'none'}]({link})\n\n"
             "Learning curves: the periodic evaluations' return (fresh episodes, sampled actions) against env "

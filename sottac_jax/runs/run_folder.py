@@ -59,6 +59,13 @@ def csv_text(columns, rows) -> str:
     return buf.getvalue()
 
 
+def read_csv_numbers(path: Path) -> list[dict]:
+    """A CSV that ``csv_text`` wrote (``metrics.csv``, ``timing.csv``), read back: every cell a float,
+    ``None`` where it is empty."""
+    with open(path, newline="") as f:
+        return [{k: (float(v) if v != "" else None) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
 class MetricsStream:
     """``metrics.csv`` written as the run goes: whole once, then appended a chunk at a time."""
 
